@@ -1,0 +1,248 @@
+"""SAR model: an independent sparse generator, parameter recovery, synthesis statistics, errors."""
+import numpy as np
+import pytest
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+import torch
+
+from torchbtf import SAREstimator, SARParams, SARSynthesizer, Support, UnstableModelError, sar_standard_errors
+from torchbtf.models.sar import sar_loglik
+from torchbtf.models import params_from_state
+
+
+def noncausal_support():
+    # Non-causal (offsets on both sides) and identifiable: no offset together with its mirror image.
+    return Support({(i, j): [(0, 1), (1, 0), (0, -1)] if i == j else [(0, 1), (1, 0)]
+                    for i in range(3) for j in range(3)}, 3)
+
+
+def true_params(support, dtype=torch.float64):
+    c = torch.zeros(1, support.num_terms, dtype=torch.float64)
+    for k, (i, j, s) in enumerate(support.terms):
+        c[0, k] = {(0, 1): 0.25, (0, -1): 0.1, (1, 0): 0.2}[s] if i == j else (0.03 if s[0] == 0 else -0.02)
+    return SARParams(coef=c, sigma2=torch.tensor([[1.0, 2.0, 0.5]]), mean=torch.tensor([[0.5, 0.2, 0.1]]),
+                     support=support).to(dtype)
+
+
+def sparse_psi(params, H, W):
+    """Ψ of eq. (4)-(7) as a scipy sparse matrix: (ΨY)_i(r) = Y_i(r) − Σ a_{s,i,j} Y_j(r ⊕ s)."""
+    C = params.support.planes
+    idx = np.arange(C * H * W).reshape(C, H, W)
+    rows, cols, vals = [np.arange(C * H * W)], [np.arange(C * H * W)], [np.ones(C * H * W)]
+    coef = params.coef[0].double().numpy()
+    for k, (i, j, s) in enumerate(params.support.terms):
+        rows.append(idx[i].ravel())
+        cols.append(np.roll(idx[j], shift=(-s[0], -s[1]), axis=(0, 1)).ravel())  # index of Y_j(r + s)
+        vals.append(np.full(H * W, -coef[k]))
+    return sp.csc_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                         shape=(C * H * W,) * 2)
+
+
+def test_fft_synthesis_equals_sparse_solve_with_the_same_noise():
+    p = true_params(noncausal_support())
+    H, W = 12, 10
+    noise = torch.randn(1, 3, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
+    y_fft = SARSynthesizer()(p, (H, W), noise=noise)
+    rhs = (noise[0] * p.sigma2[0].sqrt()[:, None, None]).numpy().ravel()
+    y_sp = spla.spsolve(sparse_psi(p, H, W), rhs).reshape(3, H, W) + p.mean[0].numpy()[:, None, None]
+    assert np.abs(y_fft[0].numpy() - y_sp).max() < 1e-10
+
+
+def test_independent_generator_statistics_match_the_spectral_density():
+    # Monte Carlo with the sparse generator (independent of the FFT path) against the
+    # autocovariance implied by S_t = Λ^-1 Σ Λ^-H (MODEL.md).
+    p = true_params(noncausal_support())
+    H = W = 8
+    lu = spla.splu(sparse_psi(p, H, W))
+    rng = np.random.default_rng(0)
+    n = 4000
+    e = rng.standard_normal((3 * H * W, n)) * np.repeat(p.sigma2[0].sqrt().numpy(), H * W)[:, None]
+    ys = lu.solve(e).reshape(3, H, W, n)
+    S = p.spectral_density((H, W))  # (1, 3, 3, H, W//2+1)
+    acov = torch.fft.irfft2(S[0], s=(H, W)).numpy()  # acov[i, j, u] = E[Y_i(r) Y_j(r - u)]... check both lags
+    for i, j, u in [(0, 0, (0, 0)), (1, 1, (0, 0)), (0, 0, (0, 1)), (0, 1, (0, 0)), (1, 2, (1, 0)), (2, 0, (0, 1))]:
+        emp = np.mean(ys[i] * np.roll(ys[j], shift=(-u[0], -u[1]), axis=(0, 1)))  # E[Y_i(r) Y_j(r+u)]
+        theo = acov[i, j, (-u[0]) % H, (-u[1]) % W]
+        se = np.std(ys[i] * np.roll(ys[j], shift=(-u[0], -u[1]), axis=(0, 1))) / np.sqrt(n * H * W / 4)
+        assert abs(emp - theo) < 5 * se + 1e-3, (i, j, u, emp, theo, se)
+
+
+def test_ml_recovers_known_coefficients_within_3_standard_errors():
+    # Standard errors: the inverse observed information (autograd Hessian of the exact torus
+    # log-likelihood at the estimate), sar_standard_errors.
+    sup = noncausal_support()
+    p = true_params(sup)
+    x = SARSynthesizer()(p, (256, 256), generator=torch.Generator().manual_seed(2))
+    ml = SAREstimator(sup, method="ml")(x)
+    assert ml.info["converged"]
+    se = sar_standard_errors(x, ml)
+    z = ((ml.coef - p.coef) / se).abs()
+    assert float(z.max()) < 3.5 and float(z.mean()) < 1.5  # 21 coefficients: max of |N(0,1)| rarely > 3.5
+    assert float(se.max()) < 0.02
+    assert torch.allclose(ml.sigma2, p.sigma2, rtol=0.03)
+    # The LS bias for a non-causal model: shown (many standard errors) and bounded.
+    ls = SAREstimator(sup, method="ls")(x)
+    bias = (ls.coef - p.coef).abs()
+    assert float((bias / se).max()) > 10
+    assert float(bias.max()) < 0.3
+    # ML's log-likelihood is the maximum: above LS's and the truth's, and equal to sar_loglik's value.
+    assert float(sar_loglik(x, ml)) == pytest.approx(float(ml.loglik), rel=1e-10)
+    assert float(ml.loglik) > float(sar_loglik(x, ls)) + 100
+    assert float(ml.loglik) > float(sar_loglik(x, p))
+
+
+def test_ls_is_exact_ml_for_a_half_support():
+    # On a one-sided support Σ_t log|det Λ_t| = 0, so LS maximises the likelihood (and is consistent).
+    sup = Support.nearest(3, planes=3, instantaneous=False)
+    c = torch.zeros(1, sup.num_terms, dtype=torch.float64)
+    for k, (i, j, s) in enumerate(sup.terms):
+        c[0, k] = {(0, 1): 0.3, (1, 0): 0.25, (1, -1): -0.1}[s] if i == j else 0.02
+    p = SARParams(c, torch.ones(1, 3, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64), sup)
+    x = SARSynthesizer()(p, (128, 128), generator=torch.Generator().manual_seed(5))
+    ls = SAREstimator(sup)(x)
+    ml = SAREstimator(sup, method="ml")(x)
+    assert float((ls.coef - ml.coef).abs().max()) < 1e-6
+    se = sar_standard_errors(x, ml)
+    assert float(((ls.coef - c) / se).abs().max()) < 4
+
+
+def test_synthesis_is_real_with_the_right_mean_variance_and_determinism():
+    p = true_params(noncausal_support())
+    syn = SARSynthesizer()
+    y = syn(p, (512, 512), generator=torch.Generator().manual_seed(0))
+    assert y.dtype == torch.float64 and not torch.is_complex(y) and torch.isfinite(y).all()
+    S = p.spectral_density((512, 512))
+    var = torch.fft.irfft2(S[0].diagonal(dim1=0, dim2=1).movedim(-1, 0), s=(512, 512))[:, 0, 0]
+    emp_var = y[0].var(dim=(-2, -1))
+    assert torch.allclose(emp_var, var, rtol=0.05)
+    assert torch.allclose(y[0].mean(dim=(-2, -1)), p.mean[0], atol=0.05)
+    y2 = syn(p, (512, 512), generator=torch.Generator().manual_seed(0))
+    assert torch.equal(y, y2)
+    y3 = syn(p, (512, 512), generator=torch.Generator().manual_seed(1))
+    assert not torch.allclose(y, y3)
+
+
+def test_enlargement_fit_small_synthesize_large_and_float32():
+    p = true_params(noncausal_support())
+    x = SARSynthesizer()(p, (64, 64), generator=torch.Generator().manual_seed(0)).float()
+    est = SAREstimator(noncausal_support(), method="ml")  # ML: LS is biased for this non-causal model
+    q = est(x)
+    assert q.coef.dtype == torch.float32
+    big = SARSynthesizer()(q, (2048, 1536), generator=torch.Generator().manual_seed(0))
+    assert big.shape == (1, 3, 2048, 1536) and big.dtype == torch.float32
+    assert torch.isfinite(big).all()
+    # The enlarged field has the small field's colour statistics (mean within 0.1, std within 15 %).
+    assert torch.allclose(big.mean((-2, -1)), x.mean((-2, -1)), atol=0.1)
+    assert torch.allclose(big.std(dim=(-2, -1)), x.std(dim=(-2, -1)), rtol=0.15)
+
+
+def test_batched_fit_equals_individual_fits():
+    p = true_params(noncausal_support())
+    x = torch.cat([SARSynthesizer()(p, (64, 64), generator=torch.Generator().manual_seed(s)) for s in range(3)])
+    est = SAREstimator(noncausal_support())
+    both = est(x)
+    for b in range(3):
+        one = est(x[b:b + 1])
+        assert torch.allclose(both.coef[b], one.coef[0], atol=1e-12)
+    assert both.select(1).coef.shape == (1, noncausal_support().num_terms)
+
+
+def test_direct_and_fft_correlations_agree():
+    x = torch.rand(2, 3, 40, 36, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    sup = Support.hierarchical(3, planes=3)
+    a = SAREstimator(sup, correlation="direct")(x)
+    b = SAREstimator(sup, correlation="fft")(x)
+    assert torch.allclose(a.coef, b.coef, atol=1e-10) and torch.allclose(a.sigma2, b.sigma2, atol=1e-12)
+    # And LS equals a plain regression on explicit shifted copies.
+    sup1 = Support.nearest(2, planes=3)
+    p = SAREstimator(sup1)(x[:1])
+    y = x[0] - x[0].mean((-2, -1), keepdim=True)
+    for i in range(3):
+        X = torch.stack([torch.roll(y[j], (-s[0], -s[1]), (0, 1)).flatten() for j, s in sup1.terms_of(i)], 1)
+        sol = torch.linalg.lstsq(X, y[i].flatten()).solution
+        k0 = sum(len(sup1.terms_of(k)) for k in range(i))
+        assert torch.allclose(p.coef[0, k0:k0 + len(sol)], sol, atol=1e-10)
+
+
+def test_pca2d_variant_reproduces_colour_covariance():
+    p = true_params(noncausal_support())
+    x = SARSynthesizer()(p, (128, 128), generator=torch.Generator().manual_seed(0))
+    q = SAREstimator(Support.nearest(4, planes=3), spectral="pca2d")(x)  # half support: LS = ML
+    assert q.spectral == "pca2d" and q.basis.shape == (1, 3, 3)
+    assert all(i == j for i, j in q.support.offsets)
+    y = SARSynthesizer()(q, (512, 512), generator=torch.Generator().manual_seed(1))
+    cx = torch.cov(x[0].flatten(1))
+    cy = torch.cov(y[0].flatten(1))
+    assert float((cx - cy).abs().max() / cx.abs().max()) < 0.15
+
+
+def test_stability_check_raises_and_stabilize_shrinks():
+    sup = Support.nearest(2, planes=1)  # (0, 1), (1, 0)
+    bad = SARParams(torch.tensor([[0.5, 0.5]]), torch.ones(1, 1), torch.zeros(1, 1), sup)
+    st = bad.stability((32, 32))
+    assert float(st["min_abs_det"]) < 1e-12  # Λ at ω = 0 is 1 − 0.5 − 0.5 = 0
+    with pytest.raises(UnstableModelError, match=r"min_t \|det Λ_t\| = .* < tolerance"):
+        SARSynthesizer()(bad, (32, 32))
+    # A near-unit-root field (cumulative sums) fits an unstable LS model; stabilize shrinks it.
+    g = torch.Generator().manual_seed(0)
+    e = torch.randn(1, 1, 64, 64, generator=g, dtype=torch.float64)
+    walk = e.cumsum(-1).cumsum(-2)
+    est = SAREstimator(sup, tol=1e-2)
+    try:
+        est(walk)
+        raised = False
+    except UnstableModelError:
+        raised = True
+    assert raised
+    q = SAREstimator(sup, tol=1e-2, stabilize=True)(walk)
+    assert float(q.shrink) < 1.0
+    assert float(q.stability()["min_abs_det"]) >= 1e-2
+    SARSynthesizer(tol=1e-2)(q, (64, 64), generator=g)  # valid now
+
+
+def test_filter_cache_is_used():
+    p = true_params(noncausal_support()).to(torch.float32)
+    syn = SARSynthesizer(cache_size=2)
+    f1 = syn.filter(p, (64, 64))
+    assert syn.filter(p, (64, 64)) is f1
+    syn.filter(p, (32, 32))
+    syn.filter(p, (16, 16))
+    assert len(syn._cache) == 2 and syn.filter(p, (64, 64)) is not f1
+
+
+def test_params_protocol():
+    p = SAREstimator(Support.nearest(3, planes=3))(torch.rand(2, 3, 32, 32, dtype=torch.float64))
+    d = p.to_dict(1)
+    assert (0, 1, (0, 0)) in d["coef"] and (2, 2, (1, -1)) in d["coef"] and len(d["coef"]) == 33
+    assert d["coef"][(0, 0, (0, 1))] == pytest.approx(float(p.coef[1, 0]))
+    tensors, meta = p.to_state()
+    q = params_from_state(tensors, meta)
+    assert torch.equal(q.coef, p.coef) and q.support == p.support and q.method == "ls"
+    assert p.to(torch.float32).coef.dtype == torch.float32
+    with pytest.raises(ValueError, match="coef must be"):
+        SARParams(torch.zeros(1, 3), torch.ones(1, 3), torch.zeros(1, 3), Support.nearest(3, planes=3))
+
+
+@pytest.mark.parametrize("bad,exc,msg", [
+    (torch.full((1, 3, 16, 16), float("nan")), ValueError, "NaN/Inf"),
+    (torch.ones(1, 3, 16, 16), ValueError, "constant"),
+    (torch.rand(1, 3, 3, 3), ValueError, "smaller than"),
+    (torch.rand(16, 16), ValueError, r"\(B, C, H, W\)"),
+    (torch.ones(1, 3, 16, 16, dtype=torch.int64), TypeError, "floating"),
+    (torch.rand(1, 2, 16, 16), ValueError, "3 planes"),
+])
+def test_bad_input_errors(bad, exc, msg):
+    with pytest.raises(exc, match=msg):
+        SAREstimator(Support.nearest(3, planes=3))(bad)
+
+
+def test_bad_options():
+    with pytest.raises(ValueError, match="method"):
+        SAREstimator(method="bayes")
+    with pytest.raises(ValueError, match="spectral"):
+        SAREstimator(spectral="4d")
+    with pytest.raises(TypeError, match="SARParams"):
+        SARSynthesizer()("not params", (8, 8))
+    p = true_params(noncausal_support())
+    with pytest.raises(ValueError, match="size"):
+        SARSynthesizer()(p, (0, 8))

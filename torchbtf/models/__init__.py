@@ -1,0 +1,8 @@
+"""Factor models: SAR, CAR and GMRF behind one interface (see :mod:`torchbtf.models.base`)."""
+from .base import (FactorModel, FactorParams, UnstableModelError, available_models, factor_model,
+                   params_from_state, register)
+from .sar import SAREstimator, SARParams, SARSynthesizer, sar_standard_errors
+
+__all__ = ["FactorModel", "FactorParams", "UnstableModelError", "available_models", "factor_model",
+           "params_from_state", "register", "SAREstimator", "SARParams", "SARSynthesizer",
+           "sar_standard_errors"]

@@ -1,0 +1,685 @@
+"""The multispectral (3D) simultaneous autoregressive model: paper section 3, MODEL.md "3D SAR".
+
+``Y_{r,i} = Σ_j Σ_{s ∈ I^{ij}} a_{s,i,j} Y_{r⊕s,j} + e_{r,i}`` on a torus, ``e_{r,i} ~ N(0, σ_i)``
+independent. In the DFT domain (torch's convention) ``Λ_t Ỹ_t = ẽ_t`` with
+``Λ_t[i, j] = δ_ij − Σ_s a_{s,i,j} exp(+i ω_st)``; synthesis is ``Ỹ_t = Λ_t^{-1} Σ^{1/2} ε̃_t``.
+
+Estimation:
+
+- ``"ls"``: least squares (paper eq. 9). The normal equations only involve the (cross-)
+  correlations ``C_jk(u) = mean_r Y_j(r) Y_k(r ⊕ u)`` at the lag differences of the support,
+  computed either by direct shifted products (few lags) or by FFT (cost independent of the
+  support size). Float64 inside.
+- ``"ml"``: exact maximum likelihood on the torus: the profile log-likelihood
+  ``Σ_t log|det Λ_t| − (N/2) Σ_i log σ̂_i(a) − (N d/2)(1 + log 2π)`` maximised with LBFGS from
+  the LS start; ``σ̂_i(a)`` is again a quadratic form of the correlations, so one LBFGS step
+  costs one pass over the frequency grid, not over the image.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections import OrderedDict
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from ..support import Support
+from .base import (FactorParams, UnstableModelError, check_images, check_size, register,
+                   shrink_to_valid)
+from .spectral import kl_basis, kl_forward, kl_inverse
+
+__all__ = ["SARParams", "SAREstimator", "SARSynthesizer", "sar_fit", "sar_synthesize",
+           "sar_transfer", "sar_filter", "sar_standard_errors", "sar_loglik", "correlations"]
+
+DEFAULT_TOL = 1e-4
+CHECK_GRID = (128, 128)
+
+
+# ---------------------------------------------------------------------------- params
+@dataclasses.dataclass(frozen=True)
+class SARParams(FactorParams):
+    """Fitted SAR parameters, batched over images.
+
+    Attributes
+    ----------
+    coef : Tensor ``(B, T)``
+        Coefficients ``a_{s,i,j}`` in the order of ``support.terms``.
+    sigma2 : Tensor ``(B, C)``
+        Driving-noise variance of each plane (of the decorrelated planes for ``pca2d``).
+    mean : Tensor ``(B, C)``
+        Per-plane mean, added back after synthesis.
+    support : Support
+    basis : Tensor ``(B, C, C)`` or None
+        KL basis of the ``pca2d`` variant (``Y = basis @ Z + mean``), None for ``3d``.
+    shrink : Tensor ``(B,)`` or None
+        Factor the coefficients were multiplied by to make the model valid (``stabilize=True``).
+    loglik : Tensor ``(B,)`` or None
+        Exact torus log-likelihood of the training image (``method="ml"``).
+    spectral, method : str
+    info : dict or None
+        Estimator diagnostics (ML: ``converged``, ``iterations``, ``grad_norm``).
+    """
+
+    model: ClassVar[str] = "sar"
+    coef: torch.Tensor
+    sigma2: torch.Tensor
+    mean: torch.Tensor
+    support: Support
+    basis: torch.Tensor | None = None
+    shrink: torch.Tensor | None = None
+    loglik: torch.Tensor | None = None
+    spectral: str = "3d"
+    method: str = "ls"
+    info: dict | None = None
+
+    def __post_init__(self):
+        if self.coef.dim() != 2 or self.coef.shape[1] != self.support.num_terms:
+            raise ValueError(f"coef must be (B, {self.support.num_terms}), got {tuple(self.coef.shape)}")
+        B = self.coef.shape[0]
+        C = self.support.planes
+        for name in ("sigma2", "mean"):
+            t = getattr(self, name)
+            if tuple(t.shape) != (B, C):
+                raise ValueError(f"{name} must be ({B}, {C}), got {tuple(t.shape)}")
+        if (self.sigma2 <= 0).any() or not torch.isfinite(self.sigma2).all():
+            raise ValueError("sigma2 must be positive and finite")
+        if not torch.isfinite(self.coef).all():
+            raise ValueError("coef contains NaN/Inf")
+        if self.basis is not None and tuple(self.basis.shape) != (B, C, C):
+            raise ValueError(f"basis must be ({B}, {C}, {C}), got {tuple(self.basis.shape)}")
+
+    @property
+    def channels(self) -> int:
+        return self.support.planes
+
+    def to_dict(self, b: int = 0) -> dict[str, Any]:
+        """Plain floats of image ``b``: ``coef`` keyed ``(i, j, (s1, s2))``, ``sigma2``, ``mean``.
+
+        Examples
+        --------
+        >>> p = SAREstimator(Support.nearest(1, planes=1))(torch.rand(1, 1, 16, 16))
+        >>> list(p.to_dict()["coef"])
+        [(0, 0, (0, 1))]
+        """
+        c = self.coef[b].tolist()
+        out = {"coef": {(i, j, s): c[k] for k, (i, j, s) in enumerate(self.support.terms)},
+               "sigma2": self.sigma2[b].tolist(), "mean": self.mean[b].tolist(),
+               "spectral": self.spectral, "method": self.method}
+        if self.basis is not None:
+            out["basis"] = self.basis[b].tolist()
+        if self.shrink is not None:
+            out["shrink"] = float(self.shrink[b])
+        if self.loglik is not None:
+            out["loglik"] = float(self.loglik[b])
+        return out
+
+    def transfer(self, size) -> torch.Tensor:
+        """``Λ_t`` on the rfft half grid of ``size``: complex128 ``(B, C, C, H, W // 2 + 1)``."""
+        return sar_transfer(self.coef, self.support, check_size(size))
+
+    def stability(self, size=None) -> dict[str, torch.Tensor]:
+        """``min_t |det Λ_t|`` and ``max_t cond(Λ_t)`` over the frequency grid of ``size``.
+
+        The model is a valid random field on that lattice iff ``min_abs_det > 0``; below the
+        estimators' ``tol`` it is treated as unstable. Default grid: 128×128.
+        """
+        lam = self.transfer(size or CHECK_GRID)
+        m = lam.permute(0, 3, 4, 1, 2)  # (B, H, Wr, C, C)
+        det = torch.linalg.det(m).abs()
+        sv = torch.linalg.svdvals(m)
+        cond = sv[..., 0] / sv[..., -1].clamp_min(1e-300)
+        return {"min_abs_det": det.flatten(1).amin(1), "cond": cond.flatten(1).amax(1)}
+
+    def spectral_density(self, size) -> torch.Tensor:
+        """``S_t = Λ_t^{-1} Σ Λ_t^{-H}`` of the (centred) field, ``(B, C, C, H, W//2+1)`` complex128.
+
+        ``E[Ỹ_t Ỹ_t^H] = H W S_t``. For ``pca2d`` it is rotated back: ``U S U^T``.
+        """
+        h, w = check_size(size)
+        F = sar_filter(self, (h, w), torch.complex128)
+        if F.dim() == 4:  # diagonal filter
+            S = torch.diag_embed((F.abs() ** 2).permute(0, 2, 3, 1)).permute(0, 3, 4, 1, 2).to(torch.complex128)
+        else:
+            S = torch.einsum("bikhw,bjkhw->bijhw", F, F.conj())
+        if self.basis is not None:
+            U = self.basis.to(torch.complex128)
+            S = torch.einsum("bik,bklhw,bjl->bijhw", U, S, U)
+        return S
+
+
+# ---------------------------------------------------------------------------- correlations
+def _lag_window(support: Support) -> tuple[list[tuple[int, int]], int]:
+    """The lag differences ``t - s`` over the target offset (0, 0) and every support offset."""
+    offs = [(0, 0)] + support.spatial_offsets()
+    lags = sorted({(t[0] - s[0], t[1] - s[1]) for s in offs for t in offs})
+    R = max(max(abs(a), abs(b)) for a, b in lags)
+    return lags, R
+
+
+def correlations(y: torch.Tensor, support: Support, method: str = "auto") -> tuple[torch.Tensor, int]:
+    """Torus (cross-)correlations ``C_jk(u) = mean_r y_j(r) y_k(r ⊕ u)`` on the lag window.
+
+    Returns a dense ``(B, C, C, 2R + 1, 2R + 1)`` float64 tensor indexed by ``u + R`` (only
+    the lags the support needs are filled on the direct path) and ``R``.
+    ``method``: ``"direct"`` (shifted products), ``"fft"`` or ``"auto"`` (direct for few lags).
+
+    Shape:
+        y: zero-mean ``(B, C, H, W)``.
+    """
+    B, C, H, W = y.shape
+    lags, R = _lag_window(support)
+    half = [u for u in lags if u[0] > 0 or (u[0] == 0 and u[1] >= 0)]
+    if method == "auto":
+        method = "direct" if len(half) <= 12 else "fft"
+    n = 2 * R + 1
+    if method == "fft":
+        f = torch.fft.rfft2(y)
+        cc = torch.fft.irfft2(f.conj().unsqueeze(2) * f.unsqueeze(1), s=(H, W)) / (H * W)
+        idx1 = torch.arange(-R, R + 1, device=y.device) % H
+        idx2 = torch.arange(-R, R + 1, device=y.device) % W
+        return cc[..., idx1[:, None], idx2[None, :]], R
+    if method != "direct":
+        raise ValueError(f"correlation method must be 'auto', 'direct' or 'fft', got {method!r}")
+    out = y.new_zeros(B, C, C, n, n)
+    flat = y.reshape(B, C, H * W)
+    for u in half:
+        shifted = torch.roll(y, shifts=(-u[0], -u[1]), dims=(-2, -1)).reshape(B, C, H * W)
+        m = flat @ shifted.transpose(1, 2) / (H * W)  # m[j, k] = C_jk(u)
+        out[:, :, :, u[0] + R, u[1] + R] = m
+        out[:, :, :, R - u[0], R - u[1]] = m.transpose(1, 2)  # C_jk(-u) = C_kj(u)
+    return out, R
+
+
+_INDEX_CACHE: dict = {}
+
+
+def _normal_index(support: Support, R: int, device) -> list[tuple[torch.Tensor, torch.Tensor, int]]:
+    """Flat indices into the correlation tensor for each plane's ``G_i``, ``h_i`` and ``C_ii(0)``."""
+    key = (support, R, str(device))
+    if key in _INDEX_CACHE:
+        return _INDEX_CACHE[key]
+    C = support.planes
+    n = 2 * R + 1
+
+    def flat(j, k, u):
+        return ((j * C + k) * n + (u[0] + R)) * n + (u[1] + R)
+
+    out = []
+    for i in range(C):
+        reg = support.terms_of(i)
+        G = [[flat(ja, jb, (sb[0] - sa[0], sb[1] - sa[1])) for (jb, sb) in reg] for (ja, sa) in reg]
+        h = [flat(i, ja, sa) for (ja, sa) in reg]
+        out.append((torch.tensor(G, dtype=torch.long, device=device).reshape(len(reg), len(reg)),
+                    torch.tensor(h, dtype=torch.long, device=device), flat(i, i, (0, 0))))
+    _INDEX_CACHE[key] = out
+    return out
+
+
+def _normal_equations(y: torch.Tensor, support: Support, method: str = "auto"):
+    """Per plane: ``G_i (B, n_i, n_i)``, ``h_i (B, n_i)``, ``c0_i (B,)`` (means over pixels)."""
+    cc, R = correlations(y, support, method)
+    flat = cc.reshape(cc.shape[0], -1)
+    return [(flat[:, G], flat[:, h], flat[:, c0]) for G, h, c0 in _normal_index(support, R, y.device)]
+
+
+def _plane_slices(support: Support) -> list[slice]:
+    out, k = [], 0
+    for i in range(support.planes):
+        n = len(support.terms_of(i))
+        out.append(slice(k, k + n))
+        k += n
+    return out
+
+
+def _residual_variance(coef: torch.Tensor, eqs, slices) -> torch.Tensor:
+    """``σ̂_i(a) = c0 − 2 a·h + aᵀ G a`` for every plane, ``(B, C)``."""
+    cols = []
+    for (G, h, c0), sl in zip(eqs, slices):
+        a = coef[:, sl]
+        cols.append(c0 - 2 * (a * h).sum(-1) + torch.einsum("bi,bij,bj->b", a, G, a))
+    return torch.stack(cols, dim=1)
+
+
+# ---------------------------------------------------------------------------- transfer / filter
+def _coef_kernel(coef: torch.Tensor, support: Support) -> tuple[torch.Tensor, int]:
+    """Coefficients on a dense window: ``K[b, i, j, s1 + R, s2 + R] = a_{s,i,j}``."""
+    R = max(support.radius, 0)
+    n = 2 * R + 1
+    C = support.planes
+    K = coef.new_zeros(coef.shape[0], C * C * n * n)
+    idx = [((i * C + j) * n + s[0] + R) * n + s[1] + R for i, j, s in support.terms]
+    K[:, idx] = coef
+    return K.reshape(-1, C, C, n, n), R
+
+
+def _phases(n: int, R: int, dtype, device, rows: slice | None = None, real_half: bool = False) -> torch.Tensor:
+    """``exp(+2πi s t / n)`` for ``s = -R..R`` (rows) and the frequencies ``t`` (columns)."""
+    t = torch.arange(n // 2 + 1 if real_half else n, device=device, dtype=torch.float64)
+    if rows is not None:
+        t = t[rows]
+    s = torch.arange(-R, R + 1, device=device, dtype=torch.float64)
+    return torch.exp(1j * 2 * math.pi * s[:, None] * t[None, :] / n).to(dtype)
+
+
+def sar_transfer(coef: torch.Tensor, support: Support, size: tuple[int, int], rows: slice | None = None) -> torch.Tensor:
+    """``Λ_t = I − Σ_s A_s exp(+i ω_st)`` on the rfft half grid (optionally a block of rows).
+
+    Shape:
+        coef ``(B, T)`` → complex128 ``(B, C, C, H_rows, W // 2 + 1)``.
+    """
+    H, W = size
+    K, R = _coef_kernel(coef.to(torch.float64), support)
+    e1 = _phases(H, R, torch.complex128, coef.device, rows)  # (n, h)
+    e2 = _phases(W, R, torch.complex128, coef.device, real_half=True)  # (n, w)
+    A = torch.einsum("bijuv,uh,vw->bijhw", K.to(torch.complex128), e1, e2)
+    eye = torch.eye(support.planes, dtype=torch.complex128, device=coef.device)[None, :, :, None, None]
+    return eye - A
+
+
+def _inverse(lam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Inverse and determinant of ``(B, C, C, ...)`` matrices; closed forms for C ≤ 3."""
+    C = lam.shape[1]
+    if C == 1:
+        det = lam[:, 0, 0]
+        return (1 / det)[:, None, None], det
+    if C == 2:
+        a, b, c, d = lam[:, 0, 0], lam[:, 0, 1], lam[:, 1, 0], lam[:, 1, 1]
+        det = a * d - b * c
+        adj = torch.stack([torch.stack([d, -b], 1), torch.stack([-c, a], 1)], 1)
+        return adj / det[:, None, None], det
+    if C == 3:
+        m = lam
+        c00 = m[:, 1, 1] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 1]
+        c01 = m[:, 1, 2] * m[:, 2, 0] - m[:, 1, 0] * m[:, 2, 2]
+        c02 = m[:, 1, 0] * m[:, 2, 1] - m[:, 1, 1] * m[:, 2, 0]
+        det = m[:, 0, 0] * c00 + m[:, 0, 1] * c01 + m[:, 0, 2] * c02
+        # adj[i, j] = cofactor[j, i]
+        adj = torch.stack([
+            torch.stack([c00, m[:, 0, 2] * m[:, 2, 1] - m[:, 0, 1] * m[:, 2, 2], m[:, 0, 1] * m[:, 1, 2] - m[:, 0, 2] * m[:, 1, 1]], 1),
+            torch.stack([c01, m[:, 0, 0] * m[:, 2, 2] - m[:, 0, 2] * m[:, 2, 0], m[:, 0, 2] * m[:, 1, 0] - m[:, 0, 0] * m[:, 1, 2]], 1),
+            torch.stack([c02, m[:, 0, 1] * m[:, 2, 0] - m[:, 0, 0] * m[:, 2, 1], m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]], 1),
+        ], 1)
+        return adj / det[:, None, None], det
+    perm = lam.movedim(1, -1).movedim(1, -1)  # (B, ..., C, C)
+    det = torch.linalg.det(perm)
+    inv = torch.linalg.inv(perm)
+    return inv.movedim(-1, 1).movedim(-1, 1), det
+
+
+def _det(lam: torch.Tensor) -> torch.Tensor:
+    """Determinant of ``(B, C, C, ...)`` matrices (closed forms for C ≤ 3)."""
+    C = lam.shape[1]
+    if C == 1:
+        return lam[:, 0, 0]
+    if C == 2:
+        return lam[:, 0, 0] * lam[:, 1, 1] - lam[:, 0, 1] * lam[:, 1, 0]
+    if C == 3:
+        m = lam
+        return (m[:, 0, 0] * (m[:, 1, 1] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 1])
+                + m[:, 0, 1] * (m[:, 1, 2] * m[:, 2, 0] - m[:, 1, 0] * m[:, 2, 2])
+                + m[:, 0, 2] * (m[:, 1, 0] * m[:, 2, 1] - m[:, 1, 1] * m[:, 2, 0]))
+    return torch.linalg.det(lam.movedim(1, -1).movedim(1, -1))
+
+
+def _is_diagonal(support: Support) -> bool:
+    return all(i == j for i, j in support.offsets)
+
+
+def sar_filter(params: SARParams, size: tuple[int, int], dtype: torch.dtype = torch.complex128,
+               tol: float = 0.0, row_block: int = 256) -> torch.Tensor:
+    """The synthesis filter ``F_t = Λ_t^{-1} Σ^{1/2}`` on the rfft half grid.
+
+    Built in float64 in blocks of rows (bounded memory at 4096² and beyond) and stored as
+    ``dtype``. For a diagonal support (``pca2d``) only the diagonal is kept:
+    ``(B, C, H, W//2+1)``; otherwise ``(B, C, C, H, W//2+1)``.
+
+    Raises
+    ------
+    UnstableModelError
+        if ``min_t |det Λ_t| < tol``.
+    """
+    H, W = size
+    B, C = params.sigma2.shape
+    sq = params.sigma2.to(torch.float64).sqrt()
+    diag = _is_diagonal(params.support)
+    Wr = W // 2 + 1
+    shape = (B, C, H, Wr) if diag else (B, C, C, H, Wr)
+    F = torch.empty(shape, dtype=dtype, device=params.coef.device)
+    min_det = torch.full((B,), math.inf, dtype=torch.float64, device=params.coef.device)
+    for r0 in range(0, H, row_block):
+        rows = slice(r0, min(H, r0 + row_block))
+        lam = sar_transfer(params.coef, params.support, (H, W), rows)
+        if diag:
+            d = torch.diagonal(lam, dim1=1, dim2=2).movedim(-1, 1)  # (B, C, h, w)
+            det_abs = d.abs().prod(1)
+            F[:, :, rows] = (sq[:, :, None, None] / d).to(dtype)
+        else:
+            inv, det = _inverse(lam)
+            det_abs = det.abs()
+            F[:, :, :, rows] = (inv * sq[:, None, :, None, None]).to(dtype)
+        min_det = torch.minimum(min_det, det_abs.flatten(1).amin(1))
+    bad = min_det < tol
+    if bad.any():
+        raise UnstableModelError(
+            f"SAR model is unstable at size {H}x{W}: min_t |det Λ_t| = {float(min_det.min()):.3g} "
+            f"< tolerance {tol:g} (batch entries {bad.nonzero().flatten().tolist()}); "
+            "refit with stabilize=True or a smaller support")
+    return F
+
+
+def _complex_of(dtype: torch.dtype) -> torch.dtype:
+    return torch.complex64 if dtype in (torch.float32, torch.float16, torch.bfloat16) else torch.complex128
+
+
+def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = None,
+                   filt: torch.Tensor | None = None, noise: torch.Tensor | None = None,
+                   tol: float = DEFAULT_TOL) -> torch.Tensor:
+    """Draw one field per batch entry: ``Y = IDFT(F_t · DFT(ε)) + mean`` (functional core).
+
+    Shape:
+        returns ``(B, C, H, W)`` in ``params.dtype``; ``noise`` (optional) is the white unit
+        noise ``ε`` of that shape, drawn from ``generator`` when not given.
+    """
+    H, W = check_size(size)
+    B, C = params.sigma2.shape
+    dtype = params.dtype
+    if filt is None:
+        filt = sar_filter(params, (H, W), _complex_of(dtype), tol)
+    if noise is None:
+        noise = torch.randn(B, C, H, W, generator=generator, dtype=dtype, device=params.device)
+    elif tuple(noise.shape) != (B, C, H, W):
+        raise ValueError(f"noise must be ({B}, {C}, {H}, {W}), got {tuple(noise.shape)}")
+    e = torch.fft.rfft2(noise.to(dtype))
+    if filt.dim() == 4:
+        y = filt * e
+    else:
+        y = filt[:, :, 0] * e[:, 0:1]
+        for j in range(1, C):
+            y = y + filt[:, :, j] * e[:, j:j + 1]
+    z = torch.fft.irfft2(y, s=(H, W))
+    if params.basis is not None:
+        return kl_inverse(z, params.mean, params.basis)
+    return z + params.mean.to(dtype)[..., None, None]
+
+
+# ---------------------------------------------------------------------------- estimation
+def _loglik_terms(coef: torch.Tensor, support: Support, size: tuple[int, int], eqs, slices):
+    """Profile log-likelihood per image, divided by N (differentiable in ``coef``)."""
+    H, W = size
+    N = H * W
+    lam = sar_transfer(coef, support, (H, W))
+    if _is_diagonal(support):
+        logdet = torch.diagonal(lam, dim1=1, dim2=2).abs().log().sum(-1)  # (B, h, w)
+    else:
+        logdet = _det(lam).abs().log()
+    w = torch.full((W // 2 + 1,), 2.0, dtype=torch.float64, device=coef.device)
+    w[0] = 1.0
+    if W % 2 == 0:
+        w[-1] = 1.0
+    sum_logdet = (logdet * w).sum((-2, -1))
+    s2 = _residual_variance(coef, eqs, slices)
+    d = support.planes
+    return sum_logdet / N - 0.5 * s2.clamp_min(1e-300).log().sum(-1) - 0.5 * d * (1 + math.log(2 * math.pi)), s2
+
+
+def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int = 100,
+            correlation: str = "auto") -> dict[str, Any]:
+    """Fit SAR coefficients to zero-mean planes ``x`` (functional core of :class:`SAREstimator`).
+
+    Returns a dict with ``coef (B, T)``, ``sigma2 (B, C)`` (float64) and, for ``"ml"``,
+    ``loglik (B,)`` and ``info``.
+    """
+    y = x.to(torch.float64)
+    B, C, H, W = y.shape
+    eqs = _normal_equations(y, support, correlation)
+    slices = _plane_slices(support)
+    coefs = []
+    for i, (G, h, c0) in enumerate(eqs):
+        try:
+            a = torch.linalg.solve(G, h.unsqueeze(-1)).squeeze(-1)
+        except RuntimeError as e:  # singular normal equations
+            raise ValueError(f"singular normal equations for plane {i}: the neighbours are linearly dependent "
+                             "(constant or degenerate plane?)") from e
+        if not torch.isfinite(a).all():
+            raise ValueError(f"non-finite LS solution for plane {i}: ill-conditioned normal equations")
+        coefs.append(a)
+    coef = torch.cat(coefs, dim=1)
+    sigma2 = _residual_variance(coef, eqs, slices)
+    out: dict[str, Any] = {"coef": coef, "sigma2": sigma2}
+    if method == "ls":
+        return out
+    if method != "ml":
+        raise ValueError(f"method must be 'ls' or 'ml', got {method!r}")
+    var = coef.detach().clone().requires_grad_(True)
+    opt = torch.optim.LBFGS([var], lr=1.0, max_iter=max_iter, tolerance_grad=1e-10, tolerance_change=1e-14,
+                            history_size=20, line_search_fn="strong_wolfe")
+
+    def closure():
+        opt.zero_grad()
+        ll, _ = _loglik_terms(var, support, (H, W), eqs, slices)
+        loss = -ll.sum()
+        if not torch.isfinite(loss):
+            return loss
+        loss.backward()
+        return loss
+
+    opt.step(closure)
+    v = var.detach().requires_grad_(True)
+    ll, s2 = _loglik_terms(v, support, (H, W), eqs, slices)
+    (g,) = torch.autograd.grad(ll.sum(), v)
+    gnorm = float(g.abs().max())
+    n_iter = int(opt.state[opt._params[0]].get("n_iter", 0))
+    ok = bool(torch.isfinite(ll).all()) and gnorm < 1e-6
+    out.update(coef=v.detach(), sigma2=s2.detach(), loglik=(ll.detach() * H * W),
+               info={"converged": ok, "iterations": n_iter, "grad_norm": gnorm})
+    return out
+
+
+def _centred(x: torch.Tensor, params: SARParams) -> torch.Tensor:
+    y = check_images(x).to(torch.float64)
+    if params.basis is not None:
+        return kl_forward(y, params.mean, params.basis)
+    return y - params.mean.to(torch.float64)[..., None, None]
+
+
+def sar_loglik(x: torch.Tensor, params: SARParams) -> torch.Tensor:
+    """Exact torus log-likelihood of ``x`` under ``params``' coefficients, profiled over σ.
+
+    ``Σ_t log|det Λ_t| − (N/2) Σ_i log σ̂_i − (N d/2)(1 + log 2π)`` with ``σ̂_i`` the residual
+    variance of ``x`` (MODEL.md). Shape: ``x (B, C, H, W)`` → ``(B,)`` float64.
+    """
+    y = _centred(x, params)
+    H, W = y.shape[-2:]
+    eqs = _normal_equations(y, params.support)
+    ll, _ = _loglik_terms(params.coef.to(torch.float64), params.support, (H, W), eqs, _plane_slices(params.support))
+    return ll * H * W
+
+
+def sar_standard_errors(x: torch.Tensor, params: SARParams) -> torch.Tensor:
+    """Asymptotic standard errors of the ML coefficients from the observed information.
+
+    The inverse Hessian of the negative profile log-likelihood ``−N·ℓ(a)`` at the estimate
+    (autograd), per image. Shape: ``(B, T)`` float64.
+    """
+    y = _centred(x, params)
+    H, W = y.shape[-2:]
+    out = []
+    for b in range(y.shape[0]):
+        eqs = _normal_equations(y[b:b + 1], params.support)
+        slices = _plane_slices(params.support)
+
+        def f(c):
+            return -_loglik_terms(c.unsqueeze(0), params.support, (H, W), eqs, slices)[0].sum() * H * W
+
+        hess = torch.autograd.functional.hessian(f, params.coef[b].to(torch.float64))
+        out.append(torch.linalg.inv(hess).diagonal().clamp_min(0).sqrt())
+    return torch.stack(out)
+
+
+class SAREstimator(nn.Module):
+    """Estimate 3D SAR parameters from an image batch.
+
+    Parameters
+    ----------
+    support : Support, optional
+        Default: ``Support.nearest(3, planes=C, kind="half")`` (the paper's "3 neighbours").
+    method : {"ls", "ml"}
+        Least squares (paper eq. 9) or exact maximum likelihood on the torus.
+    spectral : {"3d", "pca2d"}
+        ``"pca2d"``: KL-decorrelate the planes and fit independent 2D models (the support's
+        diagonal pairs).
+    stabilize : bool
+        If the fit is invalid (``min |det Λ| < tol`` on a 128×128 check grid), shrink the
+        coefficients just enough (to ``10·tol``) instead of raising.
+    tol : float
+        Validity tolerance on ``min_t |det Λ_t|``.
+    max_iter : int
+        LBFGS iterations for ``"ml"``.
+    correlation : {"auto", "direct", "fft"}
+        How the correlations of the normal equations are computed.
+
+    Shape:
+        ``forward(x)``: ``x (B, C, H, W)`` → :class:`SARParams` batched over B, in x's dtype.
+
+    Examples
+    --------
+    >>> est = SAREstimator(Support.nearest(3, planes=3))
+    >>> p = est(torch.rand(2, 3, 32, 32))
+    >>> p.coef.shape, p.sigma2.shape
+    (torch.Size([2, 33]), torch.Size([2, 3]))
+    """
+
+    def __init__(self, support: Support | None = None, method: str = "ls", spectral: str = "3d",
+                 stabilize: bool = False, tol: float = DEFAULT_TOL, max_iter: int = 100,
+                 correlation: str = "auto"):
+        super().__init__()
+        if method not in ("ls", "ml"):
+            raise ValueError(f"method must be 'ls' or 'ml', got {method!r}")
+        if spectral not in ("3d", "pca2d"):
+            raise ValueError(f"spectral must be '3d' or 'pca2d', got {spectral!r}")
+        if support is not None and not isinstance(support, Support):
+            raise TypeError(f"support must be a Support, got {type(support).__name__}")
+        self.support, self.method, self.spectral = support, method, spectral
+        self.stabilize, self.tol, self.max_iter, self.correlation = stabilize, float(tol), max_iter, correlation
+
+    def _support_for(self, C: int) -> Support:
+        sup = self.support or Support.nearest(3, planes=C, kind="half")
+        if sup.planes != C:
+            raise ValueError(f"support is for {sup.planes} planes but the images have {C} channels")
+        return sup.diagonal() if self.spectral == "pca2d" else sup
+
+    def forward(self, x: torch.Tensor) -> SARParams:
+        x = check_images(x)
+        support = self._support_for(x.shape[1])
+        x = check_images(x, min_size=2 * support.radius + 2)
+        y = x.to(torch.float64)
+        var = y.var(dim=(-2, -1))
+        scale = y.abs().amax(dim=(-2, -1)).clamp_min(1e-300)
+        if (var <= (1e-12 * scale) ** 2).any():
+            b, c = (var <= (1e-12 * scale) ** 2).nonzero()[0].tolist()
+            raise ValueError(f"image {b} plane {c} is constant (variance {float(var[b, c]):.3g}): "
+                             "a random-field model needs texture")
+        if self.spectral == "pca2d":
+            mean, basis = kl_basis(y)
+            z = kl_forward(y, mean, basis)
+        else:
+            mean, basis = y.mean(dim=(-2, -1)), None
+            z = y - mean[..., None, None]
+        fit = sar_fit(z, support, self.method, self.max_iter, self.correlation)
+        coef, sigma2 = fit["coef"], fit["sigma2"]
+        shrink = torch.ones(coef.shape[0], dtype=torch.float64, device=coef.device)
+
+        m1 = _min_abs_det(coef, support, CHECK_GRID)
+        if (m1 < self.tol).any():
+            if not self.stabilize:
+                raise UnstableModelError(
+                    f"fitted SAR model is unstable: min_t |det Λ_t| = {float(m1.min()):.3g} < tolerance "
+                    f"{self.tol:g}; pass stabilize=True to shrink the coefficients")
+            for b in (m1 < self.tol).nonzero().flatten().tolist():
+                c = shrink_to_valid(lambda c, b=b: _min_abs_det(coef[b:b + 1] * c, support, CHECK_GRID), 10 * self.tol)
+                shrink[b] = c
+            coef = coef * shrink[:, None]
+            # σ̂ must be the residual variance of the shrunk coefficients.
+            sigma2 = _residual_variance(coef, _normal_equations(z, support, self.correlation), _plane_slices(support))
+        dt = x.dtype
+        return SARParams(coef=coef.to(dt), sigma2=sigma2.to(dt), mean=mean.to(dt), support=support,
+                         basis=None if basis is None else basis.to(dt),
+                         shrink=shrink.to(dt), loglik=None if "loglik" not in fit else fit["loglik"].to(dt),
+                         spectral=self.spectral, method=self.method, info=fit.get("info"))
+
+    def extra_repr(self) -> str:
+        return f"method={self.method!r}, spectral={self.spectral!r}, support={self.support!r}"
+
+
+def _min_abs_det(coef: torch.Tensor, support: Support, size) -> torch.Tensor:
+    lam = sar_transfer(coef, support, size)
+    if _is_diagonal(support):
+        return torch.diagonal(lam, dim1=1, dim2=2).abs().prod(-1).flatten(1).amin(1)
+    return _det(lam).abs().flatten(1).amin(1)
+
+
+class SARSynthesizer(nn.Module):
+    """Synthesize SAR fields of any size by FFT, caching the spectral filter.
+
+    The filter ``Λ_t^{-1} Σ^{1/2}`` depends only on the parameters and the output size; it is
+    kept in an LRU cache keyed by the parameter values, the size, the dtype and the device.
+
+    Parameters
+    ----------
+    tol : float
+        Validity tolerance on ``min_t |det Λ_t|``: below it synthesis raises
+        :class:`~torchbtf.UnstableModelError`.
+    cache_size : int
+        Number of filters kept.
+
+    Shape:
+        ``forward(params, size=(H, W), generator=None)`` → ``(B, C, H, W)`` in params' dtype.
+
+    Examples
+    --------
+    >>> est, syn = SAREstimator(Support.nearest(3, planes=3)), SARSynthesizer()
+    >>> p = est(torch.rand(1, 3, 32, 32))
+    >>> syn(p, (128, 96), generator=torch.Generator().manual_seed(0)).shape
+    torch.Size([1, 3, 128, 96])
+    """
+
+    def __init__(self, tol: float = DEFAULT_TOL, cache_size: int = 8):
+        super().__init__()
+        self.tol = float(tol)
+        self.cache_size = int(cache_size)
+        self._cache: OrderedDict = OrderedDict()
+
+    @staticmethod
+    def _key(params: SARParams, size, dtype) -> tuple:
+        return (params.coef.detach().cpu().numpy().tobytes(), params.sigma2.detach().cpu().numpy().tobytes(),
+                params.support, tuple(size), dtype, str(params.device))
+
+    def filter(self, params: SARParams, size) -> torch.Tensor:
+        """The cached (or newly built) spectral filter for ``params`` at ``size``."""
+        size = check_size(size)
+        dtype = _complex_of(params.dtype)
+        key = self._key(params, size, dtype)
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        F = sar_filter(params, size, dtype, self.tol)
+        if self.cache_size > 0:
+            self._cache[key] = F
+            while len(self._cache) > self.cache_size:
+                self._cache.popitem(last=False)
+        return F
+
+    def clear_cache(self) -> None:
+        self._cache.clear()
+
+    def forward(self, params: SARParams, size=(256, 256), generator: torch.Generator | None = None,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
+        if not isinstance(params, SARParams):
+            raise TypeError(f"expected SARParams, got {type(params).__name__}")
+        size = check_size(size)
+        return sar_synthesize(params, size, generator, filt=self.filter(params, size), noise=noise)
+
+
+register("sar", SAREstimator, SARSynthesizer, SARParams)

@@ -1,0 +1,267 @@
+"""Neighbourhoods (contextual supports) of the Markov random field models.
+
+A support says, for every pair of spectral planes ``(i, j)``, which offsets ``s = (s1, s2)``
+(row, column) of plane ``j`` enter the model equation of plane ``i``. Offset ``s`` always
+names the neighbour ``Y_{r⊕s}`` (MODEL.md), in every model.
+"""
+from __future__ import annotations
+
+import json
+import math
+from typing import Iterable, Mapping, Sequence
+
+import torch
+
+Offset = tuple[int, int]
+Pair = tuple[int, int]
+Term = tuple[int, int, Offset]
+
+__all__ = ["Support", "is_causal", "in_half"]
+
+
+def is_causal(s: Offset) -> bool:
+    """True for offsets already visited in raster order (``s1 < 0``, or ``s1 == 0 and s2 < 0``)."""
+    return s[0] < 0 or (s[0] == 0 and s[1] < 0)
+
+
+def in_half(s: Offset) -> bool:
+    """True for the symmetric half-plane representative (``s1 > 0``, or ``s1 == 0 and s2 > 0``)."""
+    return s[0] > 0 or (s[0] == 0 and s[1] > 0)
+
+
+def _ordered_offsets(radius: int) -> list[Offset]:
+    """All non-zero offsets within ``radius``, hierarchical order: by squared length, then (s1, s2)."""
+    offs = [(a, b) for a in range(-radius, radius + 1) for b in range(-radius, radius + 1) if (a, b) != (0, 0)]
+    offs.sort(key=lambda s: (s[0] ** 2 + s[1] ** 2, s[0], s[1]))
+    return offs
+
+
+def _kind_filter(kind: str):
+    if kind == "full":
+        return lambda s: True
+    if kind == "half":
+        return in_half
+    if kind == "causal":
+        return is_causal
+    raise ValueError(f"kind must be 'full', 'half' or 'causal', got {kind!r}")
+
+
+class Support:
+    """A neighbourhood: offsets per plane pair ``(i, j)``.
+
+    Parameters
+    ----------
+    offsets : mapping
+        ``{(i, j): [(s1, s2), ...]}``; plane ``i`` uses plane ``j`` at the listed offsets.
+        ``(0, 0)`` is allowed only for ``i != j`` (a plane cannot predict itself).
+    planes : int, optional
+        Number of spectral planes ``d``; by default one more than the largest plane index.
+
+    Examples
+    --------
+    >>> s = Support.hierarchical(1, planes=1)
+    >>> s.offsets[(0, 0)]
+    ((-1, 0), (0, -1), (0, 1), (1, 0))
+    >>> Support.from_dict(s.to_dict()) == s
+    True
+    """
+
+    def __init__(self, offsets: Mapping[Pair, Iterable[Sequence[int]]], planes: int | None = None):
+        if not isinstance(offsets, Mapping):
+            raise TypeError(f"offsets must be a mapping {{(i, j): [(s1, s2), ...]}}, got {type(offsets).__name__}")
+        clean: dict[Pair, tuple[Offset, ...]] = {}
+        for key, offs in offsets.items():
+            if not (isinstance(key, tuple) and len(key) == 2 and all(isinstance(k, int) and k >= 0 for k in key)):
+                raise ValueError(f"plane pair keys must be (i, j) with non-negative ints, got {key!r}")
+            lst = []
+            for s in offs:
+                if len(s) != 2 or not all(isinstance(int(v), int) for v in s):
+                    raise ValueError(f"offset must be (s1, s2), got {s!r} for pair {key}")
+                s = (int(s[0]), int(s[1]))
+                if s == (0, 0) and key[0] == key[1]:
+                    raise ValueError(f"offset (0, 0) of plane {key[0]} on itself is not a neighbour")
+                lst.append(s)
+            if len(set(lst)) != len(lst):
+                raise ValueError(f"duplicate offsets for pair {key}: {lst}")
+            if lst:
+                clean[key] = tuple(sorted(lst, key=lambda s: (s[0] ** 2 + s[1] ** 2, s[0], s[1])))
+        top = max((max(k) for k in clean), default=-1) + 1
+        if planes is None:
+            planes = top
+        if planes < top or planes < 1:
+            raise ValueError(f"planes={planes} but the offsets name plane {top - 1}")
+        self.planes = int(planes)
+        self.offsets: dict[Pair, tuple[Offset, ...]] = dict(sorted(clean.items()))
+
+    # ------------------------------------------------------------------ constructors
+    @classmethod
+    def hierarchical(cls, order: int, planes: int = 3, cross: bool = True, kind: str = "full",
+                     instantaneous: bool = True) -> "Support":
+        """Hierarchical neighbourhood of ``order`` (order 1: 4 nearest, 2: 8, 3: 12, ...).
+
+        ``cross=True`` lets every plane use every other plane at the same offsets and at
+        ``(0, 0)`` (3D model; ``instantaneous=False`` drops the ``(0, 0)`` cross terms, which
+        make a simultaneous model poorly identified); ``cross=False`` gives independent planes.
+        ``kind`` keeps the ``"full"`` neighbourhood, its symmetric ``"half"`` or its
+        ``"causal"`` part (where ``(0, 0)`` cross terms are dropped: they are not in the past).
+
+        A SAR on a ``"half"`` support is a one-sided (causal, in reversed raster order) model:
+        ``Σ_t log|det Λ_t| = 0`` and least squares is its exact maximum likelihood. Non-causal
+        SARs need a ``"full"`` support.
+        """
+        if not isinstance(order, int) or order < 1:
+            raise ValueError(f"order must be a positive int, got {order!r}")
+        radius = int(math.isqrt(order * 4)) + 2
+        offs = _ordered_offsets(radius)
+        lengths = sorted({a * a + b * b for a, b in offs})[:order]
+        keep = _kind_filter(kind)
+        spatial = [s for s in offs if s[0] ** 2 + s[1] ** 2 in lengths and keep(s)]
+        return cls._with_cross(spatial, planes, cross, kind, instantaneous)
+
+    @classmethod
+    def nearest(cls, n: int, planes: int = 3, cross: bool = True, kind: str = "half",
+                instantaneous: bool = True) -> "Support":
+        """The first ``n`` offsets of the hierarchical ordering within ``kind``, per plane pair.
+
+        The paper's Table 1 setting "3 neighbours" is ``Support.nearest(3)`` (offsets (0, 1),
+        (1, 0), (1, -1)), or ``Support.nearest(3, kind="causal")`` for a causal model.
+        """
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"n must be a positive int, got {n!r}")
+        keep = _kind_filter(kind)
+        spatial = [s for s in _ordered_offsets(int(math.isqrt(n)) + 3) if keep(s)][:n]
+        return cls._with_cross(spatial, planes, cross, kind, instantaneous)
+
+    @classmethod
+    def _with_cross(cls, spatial: list[Offset], planes: int, cross: bool, kind: str,
+                    instantaneous: bool = True) -> "Support":
+        if not isinstance(planes, int) or planes < 1:
+            raise ValueError(f"planes must be a positive int, got {planes!r}")
+        offsets: dict[Pair, list[Offset]] = {}
+        for i in range(planes):
+            for j in range(planes):
+                if i == j:
+                    offsets[(i, j)] = list(spatial)
+                elif cross:
+                    offsets[(i, j)] = list(spatial) + ([(0, 0)] if kind != "causal" and instantaneous else [])
+        return cls(offsets, planes)
+
+    @classmethod
+    def from_correlation(cls, x: torch.Tensor, budget: int = 3, radius: int = 4, cross: bool = True,
+                         kind: str = "full", threshold: float | None = None) -> "Support":
+        """Select offsets by spatial (cross-)correlation of the zero-mean planes of ``x``.
+
+        For every plane pair the offsets within ``radius`` with the largest ``|ρ|`` are kept,
+        at most ``budget`` per pair, and only those with ``|ρ| >= threshold`` when given.
+        Correlations are estimated by FFT on the torus, averaged over the batch.
+
+        Shape:
+            x: ``(B, C, H, W)`` or ``(C, H, W)``.
+        """
+        if x.dim() == 3:
+            x = x.unsqueeze(0)
+        if x.dim() != 4:
+            raise ValueError(f"x must be (B, C, H, W) or (C, H, W), got shape {tuple(x.shape)}")
+        if not isinstance(budget, int) or budget < 1:
+            raise ValueError(f"budget must be a positive int, got {budget!r}")
+        B, C, H, W = x.shape
+        if H <= 2 * radius or W <= 2 * radius:
+            raise ValueError(f"image {H}x{W} too small for radius {radius}")
+        y = x.to(torch.float64)
+        y = y - y.mean(dim=(-2, -1), keepdim=True)
+        std = y.pow(2).mean(dim=(-2, -1)).sqrt()  # (B, C)
+        if (std <= 0).any():
+            raise ValueError("from_correlation needs planes with non-zero variance")
+        f = torch.fft.rfft2(y)
+        # corr[i, j, s] = mean_r Y_i(r) Y_j(r + s): the DFT of Y_j(r+s) is exp(+iωs) Ỹ_j.
+        cc = torch.fft.irfft2(f.conj().unsqueeze(2) * f.unsqueeze(1), s=(H, W)) / (H * W)
+        cc = cc / (std.unsqueeze(2) * std.unsqueeze(1))[..., None, None]
+        cc = cc.mean(0)  # (C, C, H, W)
+        keep = _kind_filter(kind)
+        cand = [s for s in _ordered_offsets(radius) if keep(s)]
+        offsets: dict[Pair, list[Offset]] = {}
+        for i in range(C):
+            for j in range(C):
+                if i != j and not cross:
+                    continue
+                pool = list(cand) + ([(0, 0)] if i != j and kind != "causal" else [])
+                vals = [abs(float(cc[i, j, s[0] % H, s[1] % W])) for s in pool]
+                order = sorted(range(len(pool)), key=lambda k: -vals[k])
+                chosen = [pool[k] for k in order if threshold is None or vals[k] >= threshold][:budget]
+                if chosen:
+                    offsets[(i, j)] = chosen
+        return cls(offsets, C)
+
+    # ------------------------------------------------------------------ subsets
+    def _filtered(self, keep) -> "Support":
+        return Support({k: [s for s in v if keep(s)] for k, v in self.offsets.items()}, self.planes)
+
+    def causal(self) -> "Support":
+        """The causal part: offsets with ``s1 < 0`` or ``s1 == 0, s2 < 0`` (no ``(0, 0)`` terms)."""
+        return self._filtered(is_causal)
+
+    def symmetric_half(self) -> "Support":
+        """The symmetric-half representatives: ``s1 > 0`` or ``s1 == 0, s2 > 0``."""
+        return self._filtered(in_half)
+
+    def diagonal(self) -> "Support":
+        """Only the ``(i, i)`` pairs: independent planes."""
+        return Support({k: v for k, v in self.offsets.items() if k[0] == k[1]}, self.planes)
+
+    # ------------------------------------------------------------------ views
+    @property
+    def terms(self) -> list[Term]:
+        """Flat list ``[(i, j, s), ...]`` in the order of the coefficient vector."""
+        return [(i, j, s) for (i, j), offs in self.offsets.items() for s in offs]
+
+    def terms_of(self, i: int) -> list[tuple[int, Offset]]:
+        """The ``(j, s)`` regressors of plane ``i`` (in coefficient order)."""
+        return [(j, s) for (a, j), offs in self.offsets.items() if a == i for s in offs]
+
+    @property
+    def num_terms(self) -> int:
+        return sum(len(v) for v in self.offsets.values())
+
+    @property
+    def radius(self) -> int:
+        """Largest ``|s1|`` or ``|s2|`` over all offsets."""
+        return max((max(abs(a), abs(b)) for offs in self.offsets.values() for a, b in offs), default=0)
+
+    def spatial_offsets(self) -> list[Offset]:
+        """The distinct spatial offsets, hierarchical order."""
+        out = {s for offs in self.offsets.values() for s in offs}
+        return sorted(out, key=lambda s: (s[0] ** 2 + s[1] ** 2, s[0], s[1]))
+
+    # ------------------------------------------------------------------ protocol
+    def to_dict(self) -> dict:
+        """JSON-serializable form: ``{"planes": d, "offsets": {"i,j": [[s1, s2], ...]}}``."""
+        return {"planes": self.planes,
+                "offsets": {f"{i},{j}": [list(s) for s in v] for (i, j), v in self.offsets.items()}}
+
+    @classmethod
+    def from_dict(cls, d: Mapping) -> "Support":
+        try:
+            offs = {tuple(int(t) for t in k.split(",")): [tuple(s) for s in v] for k, v in d["offsets"].items()}
+            return cls(offs, int(d["planes"]))
+        except (KeyError, AttributeError, ValueError) as e:
+            raise ValueError(f"not a serialized Support: {e}") from e
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), sort_keys=True)
+
+    @classmethod
+    def from_json(cls, s: str) -> "Support":
+        return cls.from_dict(json.loads(s))
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Support) and self.planes == other.planes and self.offsets == other.offsets
+
+    def __hash__(self) -> int:
+        return hash((self.planes, tuple(self.offsets.items())))
+
+    def __len__(self) -> int:
+        return self.num_terms
+
+    def __repr__(self) -> str:
+        pairs = ", ".join(f"({i},{j}): {list(v)}" for (i, j), v in self.offsets.items())
+        return f"Support(planes={self.planes}, terms={self.num_terms}, {{{pairs}}})"
