@@ -42,7 +42,7 @@ def test_fft_synthesis_equals_sparse_solve_with_the_same_noise():
     p = true_params(noncausal_support())
     H, W = 12, 10
     noise = torch.randn(1, 3, H, W, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
-    y_fft = SARSynthesizer()(p, (H, W), noise=noise)
+    y_fft = SARSynthesizer(zero_mean=False)(p, (H, W), noise=noise)
     rhs = (noise[0] * p.sigma2[0].sqrt()[:, None, None]).numpy().ravel()
     y_sp = spla.spsolve(sparse_psi(p, H, W), rhs).reshape(3, H, W) + p.mean[0].numpy()[:, None, None]
     assert np.abs(y_fft[0].numpy() - y_sp).max() < 1e-10
@@ -92,11 +92,13 @@ def test_ml_recovers_known_coefficients_within_3_standard_errors():
 
 
 def test_ls_is_exact_ml_for_a_half_support():
-    # On a one-sided support Σ_t log|det Λ_t| = 0, so LS maximises the likelihood (and is consistent).
-    sup = Support.nearest(3, planes=3, instantaneous=False)
+    # On a one-sided support with triangular colour coupling (instantaneous="lower", the default)
+    # Σ_t log|det Λ_t| = 0, so LS maximises the likelihood (and is consistent).
+    sup = Support.nearest(3, planes=3)
+    assert (1, 0) in sup.offsets and (0, 0) in sup.offsets[(1, 0)] and (0, 0) not in sup.offsets[(0, 1)]
     c = torch.zeros(1, sup.num_terms, dtype=torch.float64)
     for k, (i, j, s) in enumerate(sup.terms):
-        c[0, k] = {(0, 1): 0.3, (1, 0): 0.25, (1, -1): -0.1}[s] if i == j else 0.02
+        c[0, k] = {(0, 1): 0.3, (1, 0): 0.25, (1, -1): -0.1}[s] if i == j else (0.5 if s == (0, 0) else 0.02)
     p = SARParams(c, torch.ones(1, 3, dtype=torch.float64), torch.zeros(1, 3, dtype=torch.float64), sup)
     x = SARSynthesizer()(p, (128, 128), generator=torch.Generator().manual_seed(5))
     ls = SAREstimator(sup)(x)
@@ -115,7 +117,9 @@ def test_synthesis_is_real_with_the_right_mean_variance_and_determinism():
     var = torch.fft.irfft2(S[0].diagonal(dim1=0, dim2=1).movedim(-1, 0), s=(512, 512))[:, 0, 0]
     emp_var = y[0].var(dim=(-2, -1))
     assert torch.allclose(emp_var, var, rtol=0.05)
-    assert torch.allclose(y[0].mean(dim=(-2, -1)), p.mean[0], atol=0.05)
+    assert torch.allclose(y[0].mean(dim=(-2, -1)), p.mean[0], atol=1e-12)  # zero_mean: exact
+    exact = SARSynthesizer(zero_mean=False)(p, (512, 512), generator=torch.Generator().manual_seed(0))
+    assert 0 < float((exact.mean((-2, -1)) - p.mean).abs().max()) < 0.05
     y2 = syn(p, (512, 512), generator=torch.Generator().manual_seed(0))
     assert torch.equal(y, y2)
     y3 = syn(p, (512, 512), generator=torch.Generator().manual_seed(1))
@@ -213,7 +217,7 @@ def test_filter_cache_is_used():
 def test_params_protocol():
     p = SAREstimator(Support.nearest(3, planes=3))(torch.rand(2, 3, 32, 32, dtype=torch.float64))
     d = p.to_dict(1)
-    assert (0, 1, (0, 0)) in d["coef"] and (2, 2, (1, -1)) in d["coef"] and len(d["coef"]) == 33
+    assert (1, 0, (0, 0)) in d["coef"] and (2, 2, (1, -1)) in d["coef"] and len(d["coef"]) == 30
     assert d["coef"][(0, 0, (0, 1))] == pytest.approx(float(p.coef[1, 0]))
     tensors, meta = p.to_state()
     q = params_from_state(tensors, meta)

@@ -8,9 +8,11 @@ def test_hierarchical_orders():
     assert len(Support.hierarchical(1, planes=1).offsets[(0, 0)]) == 4
     assert len(Support.hierarchical(2, planes=1).offsets[(0, 0)]) == 8
     assert len(Support.hierarchical(3, planes=1).offsets[(0, 0)]) == 12
-    s = Support.hierarchical(1, planes=3)
-    assert s.offsets[(0, 1)] == ((0, 0), (-1, 0), (0, -1), (0, 1), (1, 0))  # (0,0) cross term first
-    assert s.num_terms == 3 * 4 + 6 * 5
+    s = Support.hierarchical(1, planes=3)  # instantaneous="lower": plane i uses planes j < i at (0, 0)
+    assert s.offsets[(1, 0)] == ((0, 0), (-1, 0), (0, -1), (0, 1), (1, 0))  # (0,0) cross term first
+    assert s.offsets[(0, 1)] == ((-1, 0), (0, -1), (0, 1), (1, 0))
+    assert s.num_terms == 3 * 4 + 6 * 4 + 3
+    assert Support.hierarchical(1, planes=3, instantaneous=True).num_terms == 3 * 4 + 6 * 5
     assert Support.hierarchical(1, planes=3, cross=False).num_terms == 12
     assert Support.hierarchical(1, planes=3, instantaneous=False).num_terms == 9 * 4
 
@@ -63,6 +65,8 @@ def test_bad_supports():
         Support.hierarchical(0)
     with pytest.raises(TypeError, match="mapping"):
         Support([(0, 1)])
+    with pytest.raises(ValueError, match="instantaneous"):
+        Support.nearest(3, instantaneous="upper")
     with pytest.raises(ValueError, match="kind"):
         Support.nearest(3, kind="sideways")
     with pytest.raises(ValueError, match="non-zero variance"):

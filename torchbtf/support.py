@@ -96,12 +96,15 @@ class Support:
     # ------------------------------------------------------------------ constructors
     @classmethod
     def hierarchical(cls, order: int, planes: int = 3, cross: bool = True, kind: str = "full",
-                     instantaneous: bool = True) -> "Support":
+                     instantaneous: bool | str = "lower") -> "Support":
         """Hierarchical neighbourhood of ``order`` (order 1: 4 nearest, 2: 8, 3: 12, ...).
 
         ``cross=True`` lets every plane use every other plane at the same offsets and at
-        ``(0, 0)`` (3D model; ``instantaneous=False`` drops the ``(0, 0)`` cross terms, which
-        make a simultaneous model poorly identified); ``cross=False`` gives independent planes.
+        ``(0, 0)`` (3D model); ``cross=False`` gives independent planes. The ``(0, 0)`` cross
+        terms: ``instantaneous="lower"`` (default) lets plane ``i`` use planes ``j < i`` only,
+        a triangular (Cholesky-like) colour coupling that models any colour covariance and
+        keeps a one-sided model one-sided; ``True`` uses every ``j != i`` (a simultaneous
+        system: only ML fits it consistently, and it is poorly identified); ``False`` none.
         ``kind`` keeps the ``"full"`` neighbourhood, its symmetric ``"half"`` or its
         ``"causal"`` part (where ``(0, 0)`` cross terms are dropped: they are not in the past).
 
@@ -120,7 +123,7 @@ class Support:
 
     @classmethod
     def nearest(cls, n: int, planes: int = 3, cross: bool = True, kind: str = "half",
-                instantaneous: bool = True) -> "Support":
+                instantaneous: bool | str = "lower") -> "Support":
         """The first ``n`` offsets of the hierarchical ordering within ``kind``, per plane pair.
 
         The paper's Table 1 setting "3 neighbours" is ``Support.nearest(3)`` (offsets (0, 1),
@@ -134,16 +137,19 @@ class Support:
 
     @classmethod
     def _with_cross(cls, spatial: list[Offset], planes: int, cross: bool, kind: str,
-                    instantaneous: bool = True) -> "Support":
+                    instantaneous: bool | str = "lower") -> "Support":
         if not isinstance(planes, int) or planes < 1:
             raise ValueError(f"planes must be a positive int, got {planes!r}")
+        if instantaneous not in (True, False, "lower"):
+            raise ValueError(f"instantaneous must be True, False or 'lower', got {instantaneous!r}")
         offsets: dict[Pair, list[Offset]] = {}
         for i in range(planes):
             for j in range(planes):
                 if i == j:
                     offsets[(i, j)] = list(spatial)
                 elif cross:
-                    offsets[(i, j)] = list(spatial) + ([(0, 0)] if kind != "causal" and instantaneous else [])
+                    inst = kind != "causal" and (instantaneous is True or (instantaneous == "lower" and j < i))
+                    offsets[(i, j)] = list(spatial) + ([(0, 0)] if inst else [])
         return cls(offsets, planes)
 
     @classmethod

@@ -45,7 +45,8 @@ def check_images(x: torch.Tensor, name: str = "x", min_size: int = 4) -> torch.T
         raise ValueError(f"{name} is {x.shape[-2]}x{x.shape[-1]}, smaller than the minimum {min_size}x{min_size}")
     if x.shape[0] < 1 or x.shape[1] < 1:
         raise ValueError(f"{name} has an empty batch or channel dimension: {tuple(x.shape)}")
-    if not torch.isfinite(x).all():
+    # Fast path: a finite sum implies finite entries; only an infinite sum needs the full check.
+    if not torch.isfinite(x.sum()) and not torch.isfinite(x).all():
         bad = int((~torch.isfinite(x)).sum())
         raise ValueError(f"{name} contains {bad} NaN/Inf values")
     return x

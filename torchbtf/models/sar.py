@@ -33,8 +33,10 @@ from .spectral import kl_basis, kl_forward, kl_inverse
 __all__ = ["SARParams", "SAREstimator", "SARSynthesizer", "sar_fit", "sar_synthesize",
            "sar_transfer", "sar_filter", "sar_standard_errors", "sar_loglik", "correlations"]
 
-DEFAULT_TOL = 1e-4
-CHECK_GRID = (128, 128)
+# Natural textures are strongly low-pass: on an 800² lattice a 2D unit-root-like fit has
+# |det Λ| ~ ω² ≈ 1e-5 near DC and is still a valid field. Below 1e-7 it is treated as singular.
+DEFAULT_TOL = 1e-7
+CHECK_GRID = (64, 64)
 
 
 # ---------------------------------------------------------------------------- params
@@ -123,7 +125,7 @@ class SARParams(FactorParams):
         """``min_t |det Λ_t|`` and ``max_t cond(Λ_t)`` over the frequency grid of ``size``.
 
         The model is a valid random field on that lattice iff ``min_abs_det > 0``; below the
-        estimators' ``tol`` it is treated as unstable. Default grid: 128×128.
+        estimators' ``tol`` it is treated as unstable. Default grid: 64×64.
         """
         lam = self.transfer(size or CHECK_GRID)
         m = lam.permute(0, 3, 4, 1, 2)  # (B, H, Wr, C, C)
@@ -182,11 +184,19 @@ def correlations(y: torch.Tensor, support: Support, method: str = "auto") -> tup
         return cc[..., idx1[:, None], idx2[None, :]], R
     if method != "direct":
         raise ValueError(f"correlation method must be 'auto', 'direct' or 'fft', got {method!r}")
+    # Direct path without one copy per lag: lay y out in a (H + 2R) x (W + 2R) frame twice,
+    # zero-padded (y0) and circularly padded (yp). In the flattened frames the product with
+    # the neighbour at lag u is a dot product of two contiguous slices offset by u1·Wp + u2;
+    # the zero border of y0 removes the terms that do not belong to the torus.
+    Hp, Wp = H + 2 * R, W + 2 * R
+    yp = torch.nn.functional.pad(y, (R, R, R, R), mode="circular").reshape(B, C, Hp * Wp)
+    y0 = torch.nn.functional.pad(y, (R, R, R, R)).reshape(B, C, Hp * Wp)
+    start, stop = R * Wp, (R + H) * Wp  # the rows that hold y; zero columns kill the rest
+    a = y0[:, :, start:stop]
     out = y.new_zeros(B, C, C, n, n)
-    flat = y.reshape(B, C, H * W)
     for u in half:
-        shifted = torch.roll(y, shifts=(-u[0], -u[1]), dims=(-2, -1)).reshape(B, C, H * W)
-        m = flat @ shifted.transpose(1, 2) / (H * W)  # m[j, k] = C_jk(u)
+        off = u[0] * Wp + u[1]
+        m = a @ yp[:, :, start + off:stop + off].transpose(1, 2) / (H * W)  # m[j, k] = C_jk(u)
         out[:, :, :, u[0] + R, u[1] + R] = m
         out[:, :, :, R - u[0], R - u[1]] = m.transpose(1, 2)  # C_jk(-u) = C_kj(u)
     return out, R
@@ -271,41 +281,52 @@ def sar_transfer(coef: torch.Tensor, support: Support, size: tuple[int, int], ro
     """
     H, W = size
     K, R = _coef_kernel(coef.to(torch.float64), support)
+    B, C, n = K.shape[0], support.planes, 2 * R + 1
     e1 = _phases(H, R, torch.complex128, coef.device, rows)  # (n, h)
     e2 = _phases(W, R, torch.complex128, coef.device, real_half=True)  # (n, w)
-    A = torch.einsum("bijuv,uh,vw->bijhw", K.to(torch.complex128), e1, e2)
-    eye = torch.eye(support.planes, dtype=torch.complex128, device=coef.device)[None, :, :, None, None]
-    return eye - A
+    # Separable: A[t1, t2] = Σ_u e1[u, t1] Σ_v K[u, v] e2[v, t2], two small batched matmuls.
+    P = K.to(torch.complex128).reshape(B * C * C, n, n) @ e2  # (BCC, n, w)
+    A = (e1.transpose(0, 1) @ P).reshape(B, C, C, e1.shape[1], e2.shape[1])
+    A = -A
+    A.diagonal(dim1=1, dim2=2).add_(1)
+    return A
 
 
 def _inverse(lam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Inverse and determinant of ``(B, C, C, ...)`` matrices; closed forms for C ≤ 3."""
+    """Inverse and determinant of ``(B, C, C, ...)`` matrices; closed forms for C ≤ 3.
+
+    The entries are made contiguous first: elementwise products of strided slices of a complex
+    tensor are several times slower than of contiguous ones.
+    """
     C = lam.shape[1]
+    if C > 3:
+        perm = lam.movedim(1, -1).movedim(1, -1)  # (B, ..., C, C)
+        det = torch.linalg.det(perm)
+        inv = torch.linalg.inv(perm)
+        return inv.movedim(-1, 1).movedim(-1, 1), det
+    m = [[lam[:, i, j].contiguous() for j in range(C)] for i in range(C)]
     if C == 1:
-        det = lam[:, 0, 0]
+        det = m[0][0]
         return (1 / det)[:, None, None], det
     if C == 2:
-        a, b, c, d = lam[:, 0, 0], lam[:, 0, 1], lam[:, 1, 0], lam[:, 1, 1]
-        det = a * d - b * c
-        adj = torch.stack([torch.stack([d, -b], 1), torch.stack([-c, a], 1)], 1)
-        return adj / det[:, None, None], det
-    if C == 3:
-        m = lam
-        c00 = m[:, 1, 1] * m[:, 2, 2] - m[:, 1, 2] * m[:, 2, 1]
-        c01 = m[:, 1, 2] * m[:, 2, 0] - m[:, 1, 0] * m[:, 2, 2]
-        c02 = m[:, 1, 0] * m[:, 2, 1] - m[:, 1, 1] * m[:, 2, 0]
-        det = m[:, 0, 0] * c00 + m[:, 0, 1] * c01 + m[:, 0, 2] * c02
-        # adj[i, j] = cofactor[j, i]
-        adj = torch.stack([
-            torch.stack([c00, m[:, 0, 2] * m[:, 2, 1] - m[:, 0, 1] * m[:, 2, 2], m[:, 0, 1] * m[:, 1, 2] - m[:, 0, 2] * m[:, 1, 1]], 1),
-            torch.stack([c01, m[:, 0, 0] * m[:, 2, 2] - m[:, 0, 2] * m[:, 2, 0], m[:, 0, 2] * m[:, 1, 0] - m[:, 0, 0] * m[:, 1, 2]], 1),
-            torch.stack([c02, m[:, 0, 1] * m[:, 2, 0] - m[:, 0, 0] * m[:, 2, 1], m[:, 0, 0] * m[:, 1, 1] - m[:, 0, 1] * m[:, 1, 0]], 1),
-        ], 1)
-        return adj / det[:, None, None], det
-    perm = lam.movedim(1, -1).movedim(1, -1)  # (B, ..., C, C)
-    det = torch.linalg.det(perm)
-    inv = torch.linalg.inv(perm)
-    return inv.movedim(-1, 1).movedim(-1, 1), det
+        det = m[0][0] * m[1][1] - m[0][1] * m[1][0]
+        r = 1 / det
+        adj = [[m[1][1], -m[0][1]], [-m[1][0], m[0][0]]]
+    else:
+        def cof(a, b, c, d):
+            return m[a[0]][a[1]] * m[b[0]][b[1]] - m[c[0]][c[1]] * m[d[0]][d[1]]
+
+        c00 = cof((1, 1), (2, 2), (1, 2), (2, 1))
+        c01 = cof((1, 2), (2, 0), (1, 0), (2, 2))
+        c02 = cof((1, 0), (2, 1), (1, 1), (2, 0))
+        det = m[0][0] * c00 + m[0][1] * c01 + m[0][2] * c02
+        r = 1 / det
+        # adj[i][j] = cofactor[j][i]
+        adj = [[c00, cof((0, 2), (2, 1), (0, 1), (2, 2)), cof((0, 1), (1, 2), (0, 2), (1, 1))],
+               [c01, cof((0, 0), (2, 2), (0, 2), (2, 0)), cof((0, 2), (1, 0), (0, 0), (1, 2))],
+               [c02, cof((0, 1), (2, 0), (0, 0), (2, 1)), cof((0, 0), (1, 1), (0, 1), (1, 0))]]
+    inv = torch.stack([torch.stack([a * r for a in row], 1) for row in adj], 1)
+    return inv, det
 
 
 def _det(lam: torch.Tensor) -> torch.Tensor:
@@ -375,8 +396,12 @@ def _complex_of(dtype: torch.dtype) -> torch.dtype:
 
 def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = None,
                    filt: torch.Tensor | None = None, noise: torch.Tensor | None = None,
-                   tol: float = DEFAULT_TOL) -> torch.Tensor:
+                   tol: float = DEFAULT_TOL, zero_mean: bool = True) -> torch.Tensor:
     """Draw one field per batch entry: ``Y = IDFT(F_t · DFT(ε)) + mean`` (functional core).
+
+    ``zero_mean=True`` drops the DC noise term, so the field's spatial mean is exactly
+    ``params.mean`` (for low-pass textures ``|det Λ_0|`` is tiny and the exact field's sample
+    mean would wander by ``sqrt(S_0 / N)``); ``False`` draws the exact SAR field.
 
     Shape:
         returns ``(B, C, H, W)`` in ``params.dtype``; ``noise`` (optional) is the white unit
@@ -392,6 +417,8 @@ def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = 
     elif tuple(noise.shape) != (B, C, H, W):
         raise ValueError(f"noise must be ({B}, {C}, {H}, {W}), got {tuple(noise.shape)}")
     e = torch.fft.rfft2(noise.to(dtype))
+    if zero_mean:
+        e[..., 0, 0] = 0
     if filt.dim() == 4:
         y = filt * e
     else:
@@ -447,7 +474,7 @@ def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int
         coefs.append(a)
     coef = torch.cat(coefs, dim=1)
     sigma2 = _residual_variance(coef, eqs, slices)
-    out: dict[str, Any] = {"coef": coef, "sigma2": sigma2}
+    out: dict[str, Any] = {"coef": coef, "sigma2": sigma2, "eqs": eqs}
     if method == "ls":
         return out
     if method != "ml":
@@ -531,8 +558,13 @@ class SAREstimator(nn.Module):
         ``"pca2d"``: KL-decorrelate the planes and fit independent 2D models (the support's
         diagonal pairs).
     stabilize : bool
-        If the fit is invalid (``min |det Λ| < tol`` on a 128×128 check grid), shrink the
-        coefficients just enough (to ``10·tol``) instead of raising.
+        If the fit is invalid (``min |det Λ| < tol`` on a 64×64 check grid, DC included) or
+        degenerate (its implied variance exceeds ``max_variance_ratio`` times the sample
+        variance: near-unit-root LS fits of smooth, non-periodic bands), shrink the coefficients
+        just enough (bisection on the factor, recorded in ``params.shrink``) instead of raising.
+        The variance ratio is always reported in ``params.info["variance_ratio"]``.
+    max_variance_ratio : float
+        See ``stabilize``.
     tol : float
         Validity tolerance on ``min_t |det Λ_t|``.
     max_iter : int
@@ -548,12 +580,12 @@ class SAREstimator(nn.Module):
     >>> est = SAREstimator(Support.nearest(3, planes=3))
     >>> p = est(torch.rand(2, 3, 32, 32))
     >>> p.coef.shape, p.sigma2.shape
-    (torch.Size([2, 33]), torch.Size([2, 3]))
+    (torch.Size([2, 30]), torch.Size([2, 3]))
     """
 
     def __init__(self, support: Support | None = None, method: str = "ls", spectral: str = "3d",
                  stabilize: bool = False, tol: float = DEFAULT_TOL, max_iter: int = 100,
-                 correlation: str = "auto"):
+                 correlation: str = "auto", max_variance_ratio: float = 1.5):
         super().__init__()
         if method not in ("ls", "ml"):
             raise ValueError(f"method must be 'ls' or 'ml', got {method!r}")
@@ -563,6 +595,7 @@ class SAREstimator(nn.Module):
             raise TypeError(f"support must be a Support, got {type(support).__name__}")
         self.support, self.method, self.spectral = support, method, spectral
         self.stabilize, self.tol, self.max_iter, self.correlation = stabilize, float(tol), max_iter, correlation
+        self.max_variance_ratio = float(max_variance_ratio)
 
     def _support_for(self, C: int) -> Support:
         sup = self.support or Support.nearest(3, planes=C, kind="half")
@@ -575,42 +608,83 @@ class SAREstimator(nn.Module):
         support = self._support_for(x.shape[1])
         x = check_images(x, min_size=2 * support.radius + 2)
         y = x.to(torch.float64)
-        var = y.var(dim=(-2, -1))
-        scale = y.abs().amax(dim=(-2, -1)).clamp_min(1e-300)
-        if (var <= (1e-12 * scale) ** 2).any():
-            b, c = (var <= (1e-12 * scale) ** 2).nonzero()[0].tolist()
+        mu = y.mean(dim=(-2, -1))
+        var = (y - mu[..., None, None]).pow(2).mean(dim=(-2, -1))
+        scale = mu.abs() + var.sqrt()
+        flat = var <= (1e-12 * scale.clamp_min(1e-300)) ** 2
+        if flat.any():
+            b, c = flat.nonzero()[0].tolist()
             raise ValueError(f"image {b} plane {c} is constant (variance {float(var[b, c]):.3g}): "
                              "a random-field model needs texture")
         if self.spectral == "pca2d":
             mean, basis = kl_basis(y)
             z = kl_forward(y, mean, basis)
         else:
-            mean, basis = y.mean(dim=(-2, -1)), None
+            mean, basis = mu, None
             z = y - mean[..., None, None]
         fit = sar_fit(z, support, self.method, self.max_iter, self.correlation)
         coef, sigma2 = fit["coef"], fit["sigma2"]
         shrink = torch.ones(coef.shape[0], dtype=torch.float64, device=coef.device)
 
+        eqs, slices = fit["eqs"], _plane_slices(support)
+        grid = (min(z.shape[-2], 128), min(z.shape[-1], 128))
+        sample_var = torch.stack([c0 for _, _, c0 in eqs], 1)  # (B, C)
         m1 = _min_abs_det(coef, support, CHECK_GRID)
-        if (m1 < self.tol).any():
-            if not self.stabilize:
-                raise UnstableModelError(
-                    f"fitted SAR model is unstable: min_t |det Λ_t| = {float(m1.min()):.3g} < tolerance "
-                    f"{self.tol:g}; pass stabilize=True to shrink the coefficients")
-            for b in (m1 < self.tol).nonzero().flatten().tolist():
-                c = shrink_to_valid(lambda c, b=b: _min_abs_det(coef[b:b + 1] * c, support, CHECK_GRID), 10 * self.tol)
-                shrink[b] = c
-            coef = coef * shrink[:, None]
-            # σ̂ must be the residual variance of the shrunk coefficients.
-            sigma2 = _residual_variance(coef, _normal_equations(z, support, self.correlation), _plane_slices(support))
+        if (m1 < self.tol).any() and not self.stabilize:
+            raise UnstableModelError(
+                f"fitted SAR model is unstable: min_t |det Λ_t| = {float(m1.min()):.3g} < tolerance "
+                f"{self.tol:g}; pass stabilize=True to shrink the coefficients")
+        ratio = _variance_ratio(coef, sigma2, support, grid, sample_var)
+        if self.stabilize:
+            bad = (m1 < self.tol) | (ratio > self.max_variance_ratio).any(1)
+            for b in bad.nonzero().flatten().tolist():
+                def ok(c, b=b):
+                    cb = coef[b:b + 1] * c
+                    s2 = _residual_variance(cb, [(G[b:b + 1], h[b:b + 1], c0[b:b + 1]) for G, h, c0 in eqs], slices)
+                    good = (_min_abs_det(cb, support, CHECK_GRID) >= 10 * self.tol) & \
+                        (_variance_ratio(cb, s2, support, grid, sample_var[b:b + 1]) <= self.max_variance_ratio).all(1)
+                    return good.to(torch.float64)
+
+                shrink[b] = shrink_to_valid(ok, 1.0, steps=24)
+            if bad.any():
+                coef = coef * shrink[:, None]
+                # σ̂ must be the residual variance of the shrunk coefficients.
+                sigma2 = _residual_variance(coef, eqs, slices)
+                ratio = _variance_ratio(coef, sigma2, support, grid, sample_var)
+        info = dict(fit.get("info") or {})
+        info["variance_ratio"] = [float(r) for r in ratio.amax(1)]
         dt = x.dtype
         return SARParams(coef=coef.to(dt), sigma2=sigma2.to(dt), mean=mean.to(dt), support=support,
                          basis=None if basis is None else basis.to(dt),
                          shrink=shrink.to(dt), loglik=None if "loglik" not in fit else fit["loglik"].to(dt),
-                         spectral=self.spectral, method=self.method, info=fit.get("info"))
+                         spectral=self.spectral, method=self.method, info=info)
 
     def extra_repr(self) -> str:
         return f"method={self.method!r}, spectral={self.spectral!r}, support={self.support!r}"
+
+
+def _variance_ratio(coef: torch.Tensor, sigma2: torch.Tensor, support: Support, size, sample_var: torch.Tensor
+                    ) -> torch.Tensor:
+    """Model-implied variance (DC excluded, on a ``size`` lattice) over the sample variance, ``(B, C)``.
+
+    A consistent fit gives about 1; a degenerate near-unit-root fit (LS on a smooth,
+    non-periodic band) gives hundreds: its synthesis would not look like the training image.
+    """
+    H, W = size
+    lam = sar_transfer(coef, support, (H, W))
+    if _is_diagonal(support):
+        gain = 1 / torch.diagonal(lam, dim1=1, dim2=2).abs().pow(2).movedim(-1, 1)  # (B, C, h, w)
+        S = gain * sigma2.to(torch.float64)[:, :, None, None]
+    else:
+        inv, _ = _inverse(lam)
+        S = (inv.abs().pow(2) * sigma2.to(torch.float64)[:, None, :, None, None]).sum(2)  # (B, C, h, w)
+    w = torch.full((W // 2 + 1,), 2.0, dtype=torch.float64, device=coef.device)
+    w[0] = 1.0
+    if W % 2 == 0:
+        w[-1] = 1.0
+    S[..., 0, 0] = 0  # DC: the mean is a separate parameter (zero_mean synthesis)
+    implied = (S * w).sum((-2, -1)) / (H * W)
+    return implied / sample_var.clamp_min(1e-300)
 
 
 def _min_abs_det(coef: torch.Tensor, support: Support, size) -> torch.Tensor:
@@ -629,10 +703,15 @@ class SARSynthesizer(nn.Module):
     Parameters
     ----------
     tol : float
-        Validity tolerance on ``min_t |det Λ_t|``: below it synthesis raises
-        :class:`~torchbtf.UnstableModelError`.
+        Singularity tolerance on ``min_t |det Λ_t|`` over the output lattice: below it
+        synthesis raises :class:`~torchbtf.UnstableModelError`. It is 100× below the
+        estimators' validity tolerance: margins are the estimator's job (``stabilize``), the
+        synthesizer refuses only filters that are numerically singular at the requested size.
     cache_size : int
         Number of filters kept.
+    zero_mean : bool
+        Make the spatial mean exactly ``params.mean`` (drop the DC noise term); see
+        :func:`sar_synthesize`.
 
     Shape:
         ``forward(params, size=(H, W), generator=None)`` → ``(B, C, H, W)`` in params' dtype.
@@ -645,9 +724,10 @@ class SARSynthesizer(nn.Module):
     torch.Size([1, 3, 128, 96])
     """
 
-    def __init__(self, tol: float = DEFAULT_TOL, cache_size: int = 8):
+    def __init__(self, tol: float = DEFAULT_TOL / 100, cache_size: int = 8, zero_mean: bool = True):
         super().__init__()
         self.tol = float(tol)
+        self.zero_mean = bool(zero_mean)
         self.cache_size = int(cache_size)
         self._cache: OrderedDict = OrderedDict()
 
@@ -679,7 +759,8 @@ class SARSynthesizer(nn.Module):
         if not isinstance(params, SARParams):
             raise TypeError(f"expected SARParams, got {type(params).__name__}")
         size = check_size(size)
-        return sar_synthesize(params, size, generator, filt=self.filter(params, size), noise=noise)
+        return sar_synthesize(params, size, generator, filt=self.filter(params, size), noise=noise,
+                              zero_mean=self.zero_mean)
 
 
 register("sar", SAREstimator, SARSynthesizer, SARParams)

@@ -1,0 +1,89 @@
+"""SAR benchmark: the paper's Table 1 setting against the irreducible FFT work.
+
+Fit on 800×800×3 with "3 neighbours" (3 spatial offsets per plane pair, ``Support.nearest(3)``),
+synthesis at 512×512×3, medians of repeated runs. Baseline: drawing the noise plus
+rfft2 + irfft2 of the same planes (what any FFT synthesis must do).
+
+    python benchmarks/sar.py [--threads N] [--repeats R]
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _util import machine, median_time, table  # noqa: E402
+
+from torchbtf import SAREstimator, SARSynthesizer, Support  # noqa: E402
+
+PAPER = {"analysis": 0.25, "synthesis": 1.35}
+TARGETS = {"ls800": 0.040, "cached": 1.5, "cold": 3.0, "ml256": 3.0}
+
+
+def training_image(size: int, dtype) -> torch.Tensor:
+    """A real texture: scikit-image's wood (coffee crop), tiled/cropped to size², as a (1, 3, S, S) batch."""
+    from torchbtf.textures import builtin_texture
+
+    return builtin_texture(size=size).to(dtype)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--repeats", type=int, default=9)
+    args = ap.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    print(f"# SAR benchmark ({machine()})\n")
+    support = Support.nearest(3, planes=3)
+    rows = []
+    checks = []
+    for dtype in (torch.float32, torch.float64):
+        name = str(dtype).replace("torch.", "")
+        x800 = training_image(800, dtype)
+        est = SAREstimator(support)
+        t_ls = median_time(lambda: est(x800), args.repeats)
+        params = est(x800)
+        x256 = training_image(256, dtype)
+        ml_est = SAREstimator(Support.hierarchical(1, planes=3, instantaneous=False), method="ml")
+        t_ml = median_time(lambda: ml_est(x256), max(3, args.repeats // 3), warmup=0)
+        ml_info = ml_est(x256).info
+        g = torch.Generator().manual_seed(0)
+        syn = SARSynthesizer()
+        size = (512, 512)
+
+        def baseline():
+            e = torch.randn(1, 3, *size, generator=g, dtype=dtype)
+            return torch.fft.irfft2(torch.fft.rfft2(e), s=size)
+
+        t_base = median_time(baseline, args.repeats)
+        syn(params, size, generator=g)
+        t_cached = median_time(lambda: syn(params, size, generator=g), args.repeats)
+
+        def cold():
+            syn.clear_cache()
+            return syn(params, size, generator=g)
+
+        t_cold = median_time(cold, args.repeats)
+        rows += [
+            [f"LS fit 800²×3 ({name})", f"{t_ls * 1e3:.1f} ms", f"{PAPER['analysis']} s", f"{PAPER['analysis'] / t_ls:.0f}×",
+             f"≤ {TARGETS['ls800'] * 1e3:.0f} ms"],
+            [f"ML fit 256²×3 ({name}, {ml_info['iterations']} LBFGS it.)", f"{t_ml:.2f} s", "–", "–", f"≤ {TARGETS['ml256']} s"],
+            [f"baseline noise+rfft2+irfft2 512²×3 ({name})", f"{t_base * 1e3:.1f} ms", "–", "–", "–"],
+            [f"synthesis 512²×3 cached filter ({name})", f"{t_cached * 1e3:.1f} ms ({t_cached / t_base:.2f}× base)",
+             f"{PAPER['synthesis']} s", f"{PAPER['synthesis'] / t_cached:.0f}×", f"≤ {TARGETS['cached']}× base"],
+            [f"synthesis 512²×3 cold ({name})", f"{t_cold * 1e3:.1f} ms ({t_cold / t_base:.2f}× base)",
+             f"{PAPER['synthesis']} s", f"{PAPER['synthesis'] / t_cold:.0f}×", f"≤ {TARGETS['cold']}× base"],
+        ]
+        checks += [t_ls <= TARGETS["ls800"], t_cached <= TARGETS["cached"] * t_base,
+                   t_cold <= TARGETS["cold"] * t_base, t_ml <= TARGETS["ml256"]]
+    print(table(rows, ["step", "ours (median)", "paper", "paper/ours", "target"]))
+    print(f"\ntargets met: {sum(checks)}/{len(checks)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,275 @@
+"""3D CAR: estimator, wavefront recursion, synthesizer, stability."""
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from torchbtf.models.base import UnstableModelError
+from torchbtf.models.car import (
+    CAREstimator,
+    CARParams,
+    CARSynthesizer,
+    car_fit,
+    car_recursion,
+    car_synthesize,
+    wavefront_slope,
+)
+from torchbtf.support import Support
+
+F64 = torch.float64
+
+
+def _gen(seed):
+    return torch.Generator().manual_seed(seed)
+
+
+def _naive(coef, support, noise):
+    """Pixel-by-pixel raster recursion with zeros outside the rectangle (reference)."""
+    H, W = noise.shape[-2:]
+    y = torch.zeros_like(noise)
+    for r1 in range(H):
+        for r2 in range(W):
+            v = noise[:, :, r1, r2].clone()
+            for k, (i, j, s) in enumerate(support.terms):
+                a, b = r1 + s[0], r2 + s[1]
+                if 0 <= a < H and 0 <= b < W:
+                    v[:, i] += coef[:, k] * y[:, j, a, b]
+            y[:, :, r1, r2] = v
+    return y
+
+
+def _known_params(B=1, dtype=F64):
+    """A stable 3D CAR with cross-plane terms on the paper's 3-neighbour causal support."""
+    sup = Support.nearest(3, planes=3, kind="causal")
+    g = torch.Generator().manual_seed(5)
+    coef = 0.06 * torch.randn(sup.num_terms, generator=g, dtype=F64)
+    for k, (i, j, s) in enumerate(sup.terms):
+        if i == j:
+            coef[k] = {(-1, 0): 0.45, (0, -1): 0.4, (-1, -1): -0.2}[s]
+    A = torch.randn(3, 3, generator=g, dtype=F64)
+    cov = 0.02 * (A @ A.T + 3 * torch.eye(3, dtype=F64))
+    p = CARParams(coef=coef.expand(B, -1).clone(), noise_cov=cov.expand(B, 3, 3).clone(),
+                  mean=torch.tensor([[0.5, 0.4, 0.3]], dtype=F64).expand(B, 3).clone(), support=sup)
+    return p.to(dtype)
+
+
+@pytest.mark.parametrize("support", [Support.nearest(3, planes=3, kind="causal"),
+                                     Support.hierarchical(2, planes=2, kind="causal"),
+                                     Support({(0, 0): [(0, -2), (-1, 2)], (1, 0): [(-2, -1)], (1, 1): [(0, -1)]})])
+@pytest.mark.parametrize("B", [1, 2])
+def test_recursion_equals_naive_loop(support, B):
+    g = _gen(1)
+    coef = 0.2 * torch.randn(B, support.num_terms, generator=g, dtype=F64)
+    noise = torch.randn(B, support.planes, 8, 9, generator=g, dtype=F64)
+    fast = car_recursion(coef, support, noise)
+    torch.testing.assert_close(fast, _naive(coef, support, noise), rtol=0, atol=1e-12)
+
+
+def test_wavefront_slope():
+    assert wavefront_slope([(-1, 0), (0, -1), (-1, -1)]) == 1
+    assert wavefront_slope([(0, -1)]) == 0
+    assert wavefront_slope([(-1, 1), (0, -1)]) == 2
+    assert wavefront_slope([(-1, -3)]) == 0
+    with pytest.raises(ValueError, match="not causal"):
+        wavefront_slope([(1, 0)])
+
+
+def test_estimate_is_the_exact_regression():
+    """With a negligible prior the estimate is the multivariate least-squares regression of
+    Y_r on X_r over the valid pixels: compare with numpy lstsq on an explicit design matrix."""
+    sup = Support.nearest(3, planes=3, kind="causal")
+    x = torch.rand(2, 3, 20, 17, generator=_gen(2), dtype=F64)
+    z = x - x.mean((-2, -1), keepdim=True)
+    fit = car_fit(z, sup, prior=0.0)
+    offs = sup.spatial_offsets()
+    for b in range(2):
+        zn = z[b].numpy()
+        rows, ys = [], []
+        for r1 in range(1, 20):
+            for r2 in range(1, 17):
+                rows.append(np.concatenate([zn[:, r1 + s1, r2 + s2] for s1, s2 in offs]))
+                ys.append(zn[:, r1, r2])
+        X, Y = np.array(rows), np.array(ys)
+        G, *_ = np.linalg.lstsq(X, Y, rcond=None)  # (3η, 3): Y ≈ X G
+        want = [G[offs.index(s) * 3 + j, i] for i, j, s in sup.terms]
+        np.testing.assert_allclose(fit["coef"][b].numpy(), want, rtol=0, atol=1e-10)
+        res = Y - X @ G
+        np.testing.assert_allclose(fit["noise_cov"][b].numpy() * fit["beta"], res.T @ res, rtol=1e-9, atol=1e-12)
+    assert fit["beta"] == 2.0 + 19 * 16 - 1
+
+
+def test_recovers_known_parameters():
+    """The Bayesian estimate of a causal AR is the conditional ML estimate, consistent and
+    asymptotically normal with covariance Σ_ii [V_x^{-1}]_jj; every coefficient must be within
+    5 standard errors (two-sided p ≈ 6e-7 per coefficient, fixed seed)."""
+    p = _known_params(B=4)
+    y = car_synthesize(p, (128, 128), generator=_gen(3))
+    est = CAREstimator(prior=1e-8)(y)
+    sup = p.support
+    z = y - y.mean((-2, -1), keepdim=True)
+    offs = sup.spatial_offsets()
+    views = [z[:, :, 1 + s1:128 + s1, 1 + s2:128 + s2] for s1, s2 in offs]
+    X = torch.stack(views, 1).reshape(4, 3 * len(offs), -1)
+    Vx_inv = torch.linalg.inv(X @ X.transpose(1, 2))
+    se = torch.stack([(p.noise_cov[:, i, i] * Vx_inv[:, offs.index(s) * 3 + j, offs.index(s) * 3 + j]).sqrt()
+                      for i, j, s in sup.terms], 1)
+    err = (est.coef - p.coef).abs()
+    assert float(se.max()) < 0.02  # the check is tight: a few hundredths at most
+    assert bool((err < 5 * se).all()), float((err / se).max())
+    # Noise covariance: se(Σ_ij) ≈ sqrt((Σ_ii Σ_jj + Σ_ij²) / n).
+    n = 127 * 127
+    S = p.noise_cov
+    se_cov = ((S.diagonal(dim1=1, dim2=2)[:, :, None] * S.diagonal(dim1=1, dim2=2)[:, None, :] + S ** 2) / n).sqrt()
+    assert bool(((est.noise_cov - S).abs() < 5 * se_cov).all())
+    torch.testing.assert_close(est.mean, p.mean, atol=0.05, rtol=0)
+    assert est.spectral == "3d" and est.basis is None and bool((est.shrink == 1).all())
+
+
+def test_determinism_and_enlargement():
+    p = _known_params()
+    syn = CARSynthesizer()
+    a = syn(p, (70, 50), generator=_gen(7))
+    b = syn(p, (70, 50), generator=_gen(7))
+    c = syn(p, (70, 50), generator=_gen(8))
+    assert a.shape == (1, 3, 70, 50) and a.dtype == F64
+    assert torch.equal(a, b) and not torch.allclose(a, c)
+    # Enlargement: fit on 48², synthesize 300×260; the marginal variances of the large field
+    # match the model's stationary variances (spectral density) — measured spread over seeds
+    # is ~3 %, the tolerance 15 %.
+    small = syn(p, (48, 48), generator=_gen(9))
+    q = CAREstimator()(small)
+    big = syn(q, (300, 260), generator=_gen(10))
+    assert big.shape == (1, 3, 300, 260) and torch.isfinite(big).all()
+    S = q.spectral_density((256, 256)).real.mean((1, 2)).diagonal(dim1=-2, dim2=-1)
+    torch.testing.assert_close(big.var((-2, -1)), S, rtol=0.15, atol=0)
+
+
+def test_stationary_statistics_match_model():
+    """The discarded start-up margin makes the output stationary: the lag-1 autocovariances
+    of a synthesized field match the model's (inverse DFT of the spectral density)."""
+    p = _known_params(B=2)
+    y = car_synthesize(p, (192, 192), generator=_gen(11))
+    z = y - p.mean[..., None, None]
+    S = p.spectral_density((192, 192))  # (B, H, W, C, C)
+    acf = torch.fft.ifft2(S.permute(0, 3, 4, 1, 2)).real  # acf[i, j, u] = E[Y_i(r) Y_j(r+u)]
+    for u in [(0, 0), (1, 0), (0, 1)]:
+        emp = (z * torch.roll(z, shifts=(-u[0], -u[1]), dims=(-2, -1))).mean((-2, -1))
+        want = acf[:, torch.arange(3), torch.arange(3), u[0], u[1]]
+        torch.testing.assert_close(emp, want, rtol=0.1, atol=0.0)
+
+
+def test_pca2d_variant():
+    p = _known_params()
+    y = car_synthesize(p, (96, 96), generator=_gen(12))
+    q = CAREstimator(spectral="pca2d")(y.float())
+    assert q.dtype == torch.float32 and q.spectral == "pca2d"
+    assert all(i == j for i, j, _ in q.support.terms) and q.coef.shape == (1, 9)
+    torch.testing.assert_close(q.basis[0].T @ q.basis[0], torch.eye(3), atol=1e-5, rtol=0)
+    assert float((q.noise_cov - torch.diag_embed(q.sigma2)).abs().max()) == 0.0
+    out = CARSynthesizer()(q, (128, 128), generator=_gen(13))
+    assert out.shape == (1, 3, 128, 128) and out.dtype == torch.float32
+    # Colour covariance of the synthesis vs the training image (tolerance: twice the measured
+    # spread over seeds, ~10 %).
+    def ccov(v):
+        f = v[0].reshape(3, -1).double()
+        f = f - f.mean(1, keepdim=True)
+        return f @ f.T / f.shape[1]
+    torch.testing.assert_close(ccov(out), ccov(y), atol=0.2 * float(ccov(y).diagonal().max()), rtol=0)
+
+
+def test_stability_measures():
+    sup = Support({(0, 0): [(0, -1)]})
+    p = CARParams(coef=torch.tensor([[0.5]], dtype=F64), noise_cov=torch.ones(1, 1, 1, dtype=F64),
+                  mean=torch.zeros(1, 1, dtype=F64), support=sup)
+    st = p.stability()
+    # |1 − 0.5 e^{iω}| is smallest at ω = 0; the row AR's root gives spectral radius 0.5.
+    torch.testing.assert_close(st["min_abs_det"], torch.tensor([0.5], dtype=F64))
+    torch.testing.assert_close(st["spectral_radius"], torch.tensor([0.5], dtype=F64))
+    torch.testing.assert_close(st["cond"], torch.tensor([1.0], dtype=F64))  # a 1×1 B_t: cond 1
+    sup2 = Support({(0, 0): [(-1, 0)]})
+    p2 = CARParams(coef=torch.tensor([[0.7]], dtype=F64), noise_cov=torch.ones(1, 1, 1, dtype=F64),
+                   mean=torch.zeros(1, 1, dtype=F64), support=sup2)
+    torch.testing.assert_close(p2.stability()["spectral_radius"], torch.tensor([0.7], dtype=F64))
+
+
+def _params1(coef, s=(0, -1)):
+    return CARParams(coef=torch.tensor([[coef]], dtype=F64), noise_cov=torch.ones(1, 1, 1, dtype=F64),
+                     mean=torch.zeros(1, 1, dtype=F64), support=Support({(0, 0): [s]}))
+
+
+def test_invalid_params_raise():
+    # Explosive AR: |det| on the torus is fine (≥ 0.5) but the recursion diverges.
+    with pytest.raises(UnstableModelError, match="spectral radius"):
+        CARSynthesizer()(_params1(1.5), (16, 16))
+    # Unit root: det B_t = 0 at ω = 0.
+    with pytest.raises(UnstableModelError, match="det"):
+        CARSynthesizer()(_params1(1.0), (16, 16))
+    # The divergence guard of the recursion itself.
+    with pytest.raises(UnstableModelError, match="diverges"):
+        car_recursion(torch.tensor([[1.5]]), Support({(0, 0): [(0, -1)]}), torch.randn(1, 1, 4, 400), guard=1e3)
+    with pytest.raises(TypeError):
+        CARSynthesizer()("not params", (8, 8))
+
+
+def test_unstable_fit_raises_or_shrinks():
+    # A random walk along rows and columns: the fit is near the unit root, so a strict
+    # tolerance rejects it; stabilize=True shrinks just enough.
+    x = torch.randn(1, 1, 64, 64, generator=_gen(14), dtype=F64).cumsum(-1).cumsum(-2)
+    sup = Support.nearest(3, planes=1, kind="causal")
+    # The fit is the integrated process y_r ≈ y_(r-(0,1)) + y_(r-(1,0)) − y_(r-(1,1)): a unit root.
+    with pytest.raises(UnstableModelError, match=r"spectral radius 0\.99|spectral radius 1"):
+        CAREstimator(sup)(x)
+    # A valid but nearly singular fit (the shrunk one below) still fails a strict tolerance.
+    with pytest.raises(UnstableModelError, match="tolerance 0.9"):
+        CAREstimator(sup, tol=0.9)(torch.randn(1, 1, 64, 64, generator=_gen(16), dtype=F64).cumsum(-1))
+    p = CAREstimator(sup, tol=0.02, stabilize=True)(x)
+    c = float(p.shrink[0])
+    assert 0 < c < 1
+    m = float(p.stability()["min_abs_det"][0])
+    assert 0.2 <= m < 0.2 + 1e-6  # shrunk to 10·tol, on the valid side of the bisection
+    out = CARSynthesizer()(p, (32, 32), generator=_gen(15))
+    assert torch.isfinite(out).all()
+
+
+def test_bad_input():
+    est = CAREstimator()
+    with pytest.raises(ValueError, match="NaN"):
+        x = torch.rand(1, 3, 16, 16)
+        x[0, 1, 3, 3] = math.nan
+        est(x)
+    with pytest.raises(ValueError, match="constant"):
+        x = torch.rand(1, 3, 16, 16)
+        x[0, 2] = 0.25
+        est(x)
+    with pytest.raises(ValueError, match="smaller than"):
+        est(torch.rand(1, 3, 2, 16))
+    with pytest.raises(TypeError):
+        est(torch.ones(1, 3, 16, 16, dtype=torch.int64))
+    with pytest.raises(ValueError, match="channels"):
+        CAREstimator(Support.nearest(3, planes=2, kind="causal"))(torch.rand(1, 3, 16, 16))
+    with pytest.raises(ValueError, match="causal"):
+        CAREstimator(Support.nearest(3, planes=3, kind="half"))
+    with pytest.raises(ValueError, match="spectral"):
+        CAREstimator(spectral="4d")
+    with pytest.raises(ValueError, match="beta0"):
+        CAREstimator(beta0=0.5)
+    with pytest.raises(ValueError, match="size"):
+        CARSynthesizer()(_params1(0.3), (0, 4))
+
+
+def test_prior_matrix_and_beta0():
+    """A float prior v means V0 = v·I; β0 only rescales Σ̂ = λ / (β0 + n − 1)."""
+    x = torch.rand(1, 3, 24, 24, generator=_gen(17), dtype=F64)
+    sup = Support.nearest(3, planes=3, kind="causal")
+    a = CAREstimator(sup, prior=0.5)(x)
+    b = CAREstimator(sup, prior=0.5 * torch.eye(12, dtype=F64))(x)
+    torch.testing.assert_close(a.coef, b.coef, rtol=0, atol=1e-14)
+    c = CAREstimator(sup, prior=0.5, beta0=11.0)(x)
+    n = 23 * 23  # valid pixels: one row on top and one column on the left are lost
+    torch.testing.assert_close(c.noise_cov * (11.0 + n - 1), a.noise_cov * (2.0 + n - 1), rtol=1e-12, atol=0)
+    # The prior is a ridge: a huge one shrinks the coefficients towards zero.
+    big = CAREstimator(sup, prior=1e6)(x)
+    assert float(big.coef.abs().max()) < 1e-3 < float(a.coef.abs().max())
+    with pytest.raises(ValueError, match="prior V0"):
+        CAREstimator(sup, prior=torch.eye(5, dtype=F64))(x)

@@ -1,0 +1,458 @@
+"""The BTF-SAR model end to end (paper section 2, MODEL.md "BTF-SAR model").
+
+Fit: range map by photometric stereo, made seamless by the image roller; the illumination/view
+space segmented into clusters (Lab cumulative histograms + K-means); the representative image of
+each cluster decomposed by a Laplacian pyramid, one factor model (SAR by default) per level.
+
+Synthesis for a query ``(theta_i, phi_i, theta_v, phi_v)``: the cluster of the nearest measured
+direction pair (or a blend of the clusters of the nearest pairs, for directions never measured),
+synthesized at any size, the pyramid collapsed, optionally bump-shaded with the range map.
+
+What is stored: the range map tile (16-bit), per cluster and level the parameters, the
+direction → cluster table and the measured angles. One ``.npz`` file with a format version and
+JSON metadata, read with ``allow_pickle=False``.
+"""
+from __future__ import annotations
+
+import io as _io
+import json
+import os
+import tempfile
+import time
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from .data import sampling
+from .models.base import check_size
+from .multiscale import MultiscaleModel, MultiscaleParams
+from .support import Support
+
+__all__ = ["BTFSAR", "FORMAT", "FORMAT_VERSION"]
+
+FORMAT = "torchbtf-btfsar"
+FORMAT_VERSION = 1
+
+
+def _as_angles(*angles) -> tuple[torch.Tensor, bool]:
+    parts = [torch.as_tensor(a, dtype=torch.float64) for a in angles]
+    if any(p.dim() > 1 for p in parts):
+        raise ValueError(f"angles must be floats or 1-D tensors, got shapes {[tuple(p.shape) for p in parts]}")
+    scalar = all(p.dim() == 0 for p in parts)
+    if not all(torch.isfinite(p).all() for p in parts):
+        raise ValueError("angles must be finite")
+    return torch.stack(torch.broadcast_tensors(*[p.reshape(-1) for p in parts]), -1), scalar
+
+
+class BTFSAR:
+    """A fitted BTF-SAR material model.
+
+    Parameters
+    ----------
+    n_clusters : int
+        Clusters of the illumination/view space (paper: 20 suffice for most materials).
+    levels : int
+        Laplacian pyramid levels per cluster.
+    factor : {"sar", "car", "gmrf"}
+        The factor model of every level.
+    support : Support, optional
+        The factor models' neighbourhood; default the model's own default ("3 neighbours").
+    estimator : {"ls", "ml"}
+        SAR estimation method (ignored by CAR/GMRF).
+    spectral : {"3d", "pca2d"}, optional
+        Multispectral model or KL-decorrelated 2D models; default the factor model's default.
+    bins : int
+        Cumulative-histogram thresholds per Lab channel for the segmentation.
+    roller : bool
+        Make the range map seamless with the image roller (else it is tiled as it is). Not
+        needed, and not used, for ``periodic`` samples.
+    periodic : bool, optional
+        Integrate normals on the torus (True for toroidal samples such as the synthetic BTF) or
+        with mirror borders (False, measured crops). Default: False.
+    progress : bool
+        Show a tqdm progress bar while fitting.
+    factor_options : dict, optional
+        Further options of the factor estimator (e.g. ``{"stabilize": False}``).
+
+    Examples
+    --------
+    >>> from torchbtf.data import synthetic_btf, sampling
+    >>> btf, _ = synthetic_btf(sampling=sampling.hemisphere([0, 45], [1, 4]), size=32, seed=0)  # doctest: +SKIP
+    >>> model = BTFSAR(n_clusters=4, levels=2, progress=False).fit(btf)  # doctest: +SKIP
+    >>> model.synthesize(30, 0, 0, 0, size=(64, 64)).shape  # doctest: +SKIP
+    torch.Size([3, 64, 64])
+    """
+
+    def __init__(self, n_clusters: int = 20, levels: int = 3, factor: str = "sar", support: Support | None = None,
+                 estimator: str = "ls", spectral: str | None = None, bins: int = 32, roller: bool = True,
+                 periodic: bool = False, progress: bool = True, factor_options: dict | None = None):
+        if not isinstance(n_clusters, int) or n_clusters < 1:
+            raise ValueError(f"n_clusters must be a positive int, got {n_clusters!r}")
+        if not isinstance(levels, int) or levels < 1:
+            raise ValueError(f"levels must be a positive int, got {levels!r}")
+        if factor not in ("sar", "car", "gmrf"):
+            raise ValueError(f"factor must be 'sar', 'car' or 'gmrf', got {factor!r}")
+        if estimator not in ("ls", "ml"):
+            raise ValueError(f"estimator must be 'ls' or 'ml', got {estimator!r}")
+        self.n_clusters, self.levels, self.factor = n_clusters, levels, factor
+        self.support, self.estimator, self.spectral, self.bins = support, estimator, spectral, bins
+        self.use_roller, self.periodic, self.progress = roller, periodic, progress
+        self.factor_options = dict(factor_options or {})
+        self.params: MultiscaleParams | None = None
+        self.labels: torch.Tensor | None = None  # (V, L) cluster of each measured pair
+        self.view_angles: torch.Tensor | None = None
+        self.light_angles: torch.Tensor | None = None
+        self.representatives: torch.Tensor | None = None  # (K, 2) [v, l]
+        self.height_tile: torch.Tensor | None = None  # (h, w) seamless range-map tile, pixel units
+        self.height_codes: torch.Tensor | None = None  # uint16 codes of the tile as stored
+        self.height_scale: tuple[float, float] = (0.0, 1.0)
+        self.encoding = "srgb"
+        self.channels = 0
+        self.fit_size: tuple[int, int] = (0, 0)
+        self.fit_info: dict[str, Any] = {}
+        self._multiscale: MultiscaleModel | None = None
+        self._height_cache: dict = {}
+        self.reset_counters()
+
+    # ------------------------------------------------------------------ internals
+    def _estimator_options(self) -> dict:
+        opts = dict(self.factor_options)
+        if self.support is not None:
+            opts.setdefault("support", self.support)
+        if self.factor == "sar":
+            opts.setdefault("method", self.estimator)
+            # Real representative images have near-unit-root residual levels: shrink, don't fail.
+            opts.setdefault("stabilize", True)
+        elif self.factor in ("car", "gmrf"):
+            opts.setdefault("stabilize", True)
+        if self.spectral is not None:
+            opts.setdefault("spectral", self.spectral)
+        return opts
+
+    def _model(self) -> MultiscaleModel:
+        if self._multiscale is None:
+            syn = {"cache_size": 4 * self.n_clusters * 2} if self.factor == "sar" else None
+            self._multiscale = MultiscaleModel(self.levels, self.factor, syn, **self._estimator_options())
+        return self._multiscale
+
+    def _check_fitted(self) -> None:
+        if self.params is None:
+            raise RuntimeError("the model is not fitted: call fit(btf) or BTFSAR.load(path)")
+
+    def reset_counters(self) -> None:
+        """Clear the record of what was synthesized (see :attr:`counters`)."""
+        self.counters: dict[str, Any] = {"clusters_synthesized": set(), "calls": 0}
+
+    # ------------------------------------------------------------------ fit
+    def fit(self, btf, generator: torch.Generator | None = None) -> "BTFSAR":
+        """Fit the model to a BTF (``torchbtf.BTF``); returns ``self``."""
+        from tqdm.auto import tqdm
+
+        from . import rangemap
+        from .roller import Roller
+        from .segment import segment
+
+        for attr in ("view_angles", "light_angles", "get", "batches", "shape"):
+            if not hasattr(btf, attr):
+                raise TypeError(f"fit needs a torchbtf.BTF (missing .{attr}), got {type(btf).__name__}")
+        V, L, C, H, W = btf.shape
+        if V * L < self.n_clusters:
+            raise ValueError(f"n_clusters={self.n_clusters} exceeds the {V * L} measured images")
+        if min(H, W) < 2 ** (self.levels - 1) * 8:
+            raise ValueError(f"images {H}x{W} are too small for {self.levels} pyramid levels "
+                             f"(need at least {2 ** (self.levels - 1) * 8} pixels per side)")
+        times: dict[str, float] = {}
+        bar = tqdm(total=4, desc="BTF-SAR fit", disable=not self.progress, leave=False)
+        t0 = time.perf_counter()
+        bar.set_postfix_str("range map")
+        rm = rangemap.estimate(btf, periodic=self.periodic)
+        height = rm.height.to(torch.float32)
+        if self.use_roller and not self.periodic:
+            roll = Roller().fit(height[None])
+            tile = roll.tile(tuple(roll.box[2:]))[0]
+        else:  # a toroidal sample's range map is seamless as it is
+            tile = height
+        self._set_height(tile)
+        times["range_map"] = time.perf_counter() - t0
+        bar.update()
+
+        t0 = time.perf_counter()
+        bar.set_postfix_str("segmentation")
+        seg = segment(btf, n_clusters=self.n_clusters, bins=self.bins, generator=generator)
+        times["segmentation"] = time.perf_counter() - t0
+        bar.update()
+
+        t0 = time.perf_counter()
+        bar.set_postfix_str("factor models")
+        reps = seg.representatives
+        images = torch.stack([btf.get(int(v), int(l), linear=False) for v, l in reps.tolist()])
+        self.params = self._model().fit(images.to(torch.float32))
+        times["factor_models"] = time.perf_counter() - t0
+        bar.update()
+
+        self.labels = seg.labels.to(torch.int64).cpu()
+        self.representatives = reps.cpu()
+        self.view_angles = btf.view_angles.to(torch.float64).cpu()
+        self.light_angles = btf.light_angles.to(torch.float64).cpu()
+        self.encoding = getattr(btf, "encoding", "srgb")
+        self.channels = C
+        self.fit_size = (H, W)
+        self.n_clusters = int(seg.n_clusters)
+        bar.update()
+        bar.close()
+        self.fit_info = {"times": times, "range_map_view": int(rm.view)}
+        return self
+
+    def _set_height(self, tile: torch.Tensor) -> None:
+        """Quantize the range-map tile to 16 bits (what is stored) and keep its exact decoding."""
+        lo, hi = float(tile.min()), float(tile.max())
+        scale = (hi - lo) / 65535.0 if hi > lo else 1.0
+        codes = torch.round((tile.double() - lo) / scale).clamp(0, 65535).to(torch.int32)
+        self._set_codes(codes, lo, scale)
+
+    def _set_codes(self, codes: torch.Tensor, lo: float, scale: float) -> None:
+        self.height_codes = codes
+        self.height_scale = (lo, scale)
+        h = codes.to(torch.float64) * scale + lo
+        self.height_tile = (h - h.mean()).to(torch.float32)
+        self._height_cache = {}
+
+    # ------------------------------------------------------------------ queries
+    def height_map(self, size=None) -> torch.Tensor:
+        """Range map ``(H, W)`` in pixel units, tiled seamlessly to ``size`` (default: as fitted)."""
+        self._check_fitted()
+        tile = self.height_tile
+        if size is None:
+            return tile.clone()
+        h, w = check_size(size)
+        rows = torch.arange(h) % tile.shape[0]
+        cols = torch.arange(w) % tile.shape[1]
+        return tile[rows[:, None], cols[None, :]]
+
+    def normal_map(self, size=None) -> torch.Tensor:
+        """Unit normals ``(3, H, W)`` of :meth:`height_map` (CONVENTIONS.md frame, periodic)."""
+        from .rangemap import height_to_normals
+
+        key = None if size is None else check_size(size)
+        if key not in self._height_cache:
+            self._height_cache[key] = height_to_normals(self.height_map(size), periodic=True).to(torch.float32)
+        return self._height_cache[key]
+
+    def nearest_pairs(self, theta_i, phi_i, theta_v, phi_v) -> tuple[torch.Tensor, torch.Tensor]:
+        """Indices ``(v, l)`` ``(N,)`` of the nearest measured view and light (angular distance)."""
+        self._check_fitted()
+        q, _ = _as_angles(theta_i, phi_i, theta_v, phi_v)
+        l = sampling.nearest_direction(q[:, :2], self.light_angles)
+        v = sampling.nearest_direction(q[:, 2:], self.view_angles)
+        return v, l
+
+    def cluster_of(self, theta_i, phi_i, theta_v, phi_v) -> torch.Tensor:
+        """Cluster id ``(N,)`` of the nearest measured direction pair of each query."""
+        v, l = self.nearest_pairs(theta_i, phi_i, theta_v, phi_v)
+        return self.labels[v, l]
+
+    def blend_weights(self, theta_i: float, phi_i: float, theta_v: float, phi_v: float, k: int = 4
+                      ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Clusters and weights for an unmeasured direction: the ``k`` nearest measured pairs.
+
+        Distance of a pair = angle between the query and measured light + angle between the
+        views (degrees); weights ∝ 1 / distance (an exact match gets weight 1), summed per
+        cluster. Returns ``(clusters (M,), weights (M,))`` with weights summing to 1.
+        """
+        self._check_fitted()
+        q, _ = _as_angles(theta_i, phi_i, theta_v, phi_v)
+        if q.shape[0] != 1:
+            raise ValueError("blend_weights takes one direction pair")
+        dl = sampling.angular_distance(q[:, :2], self.light_angles)  # (L,)
+        dv = sampling.angular_distance(q[:, 2:], self.view_angles)  # (V,)
+        d = (dv[:, None] + dl[None, :]).flatten()
+        k = min(k, d.numel())
+        dist, idx = torch.topk(d, k, largest=False)
+        labels = self.labels.flatten()[idx]
+        if float(dist[0]) < 1e-9:
+            return labels[:1], torch.ones(1, dtype=torch.float64)
+        w = 1.0 / dist
+        clusters = torch.unique(labels)
+        weights = torch.stack([w[labels == c].sum() for c in clusters])
+        return clusters, weights / weights.sum()
+
+    # ------------------------------------------------------------------ synthesis
+    def synthesize_cluster(self, k: int, size=None, generator: torch.Generator | None = None,
+                           skip_levels: int = 0) -> torch.Tensor:
+        """The smooth texture of cluster ``k``: ``(C, H, W)`` float32, encoded like the BTF, in [0, 1].
+
+        ``skip_levels=j`` drops the ``j`` finest levels: ``(ceil(H / 2^j), ceil(W / 2^j))``.
+        Only this cluster's params are used; the spectral filters are cached per (cluster, size).
+        """
+        self._check_fitted()
+        if not isinstance(k, (int, np.integer)) or not 0 <= int(k) < self.n_clusters:
+            raise ValueError(f"cluster index must be an int in [0, {self.n_clusters}), got {k!r}")
+        size = check_size(size if size is not None else self.fit_size)
+        out = self._model().sample(self.params.select(int(k)), size, generator, skip_levels)[0]
+        self.counters["clusters_synthesized"].add((int(k), size, int(skip_levels)))
+        self.counters["calls"] += 1
+        return out.clamp(0, 1)
+
+    def synthesize(self, theta_i, phi_i, theta_v, phi_v, size=None, generator: torch.Generator | None = None,
+                   shading: str = "none", interpolation: str = "nearest") -> torch.Tensor:
+        """Synthesize the material for an illumination/view direction pair (degrees).
+
+        Parameters
+        ----------
+        theta_i, phi_i, theta_v, phi_v : float or 1-D tensors
+            Light and view directions; tensors give a batch of queries.
+        size : (H, W), optional
+            Output size (any; default the fitted size).
+        generator : torch.Generator, optional
+        shading : {"none", "bump"}
+            ``"bump"``: modulate by the range map's normals under the light (relative Lambert,
+            :func:`torchbtf.render.bump.bump_shade`).
+        interpolation : {"nearest", "blend"}
+            ``"nearest"``: the cluster of the nearest measured pair. ``"blend"``: a weighted sum
+            of the textures of the clusters of the 4 nearest measured pairs, all drawn with the
+            same noise (so they align), weights from :meth:`blend_weights`: for directions
+            never measured.
+
+        Returns
+        -------
+        Tensor ``(C, H, W)``, or ``(N, C, H, W)`` for tensor angles; float32 in [0, 1].
+        """
+        self._check_fitted()
+        if shading not in ("none", "bump"):
+            raise ValueError(f"shading must be 'none' or 'bump', got {shading!r}")
+        if interpolation not in ("nearest", "blend"):
+            raise ValueError(f"interpolation must be 'nearest' or 'blend', got {interpolation!r}")
+        q, scalar = _as_angles(theta_i, phi_i, theta_v, phi_v)
+        size = check_size(size if size is not None else self.fit_size)
+        outs = []
+        for ti, pi, tv, pv in q.tolist():
+            if interpolation == "nearest":
+                tex = self.synthesize_cluster(int(self.cluster_of(ti, pi, tv, pv)[0]), size, generator)
+            else:
+                clusters, weights = self.blend_weights(ti, pi, tv, pv)
+                state = generator.get_state() if generator is not None else None
+                seed = None if generator is not None else int(torch.randint(0, 2 ** 62, (1,)))
+                tex = 0
+                for c, w in zip(clusters.tolist(), weights.tolist()):
+                    g = torch.Generator()
+                    if state is not None:
+                        g.set_state(state)
+                    else:
+                        g.manual_seed(seed)
+                    tex = tex + w * self.synthesize_cluster(c, size, g)
+                if generator is not None:  # advance the caller's generator past one draw
+                    self.synthesize_cluster(int(clusters[0]), size, generator)
+            if shading == "bump":
+                from .render.bump import bump_shade
+
+                light = sampling.to_vectors(torch.tensor([[ti, pi]], dtype=torch.float64))[0].to(tex.dtype)
+                tex = bump_shade(tex, self.normal_map(size), light, relative=True, encoding=self.encoding)
+            outs.append(tex)
+        return outs[0] if scalar else torch.stack(outs)
+
+    # ------------------------------------------------------------------ persistence
+    def _arrays(self) -> dict[str, np.ndarray]:
+        self._check_fitted()
+        tensors, pmeta = self.params.to_state()
+        meta = {
+            "format": FORMAT, "version": FORMAT_VERSION, "n_clusters": self.n_clusters, "levels": self.levels,
+            "factor": self.factor, "estimator": self.estimator, "spectral": self.spectral, "bins": self.bins,
+            "roller": self.use_roller, "periodic": self.periodic, "encoding": self.encoding,
+            "channels": self.channels, "fit_size": list(self.fit_size), "height_scale": list(self.height_scale),
+            "support": None if self.support is None else self.support.to_dict(), "params": pmeta,
+            "fit_info": self.fit_info,
+        }
+        arrays = {f"p:{k}": v.numpy() for k, v in tensors.items()}
+        K = self.n_clusters
+        arrays.update({
+            "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8),
+            "labels": self.labels.numpy().astype(np.uint8 if K <= 256 else np.int32),
+            "representatives": self.representatives.numpy().astype(np.int32),
+            "view_angles": self.view_angles.numpy().astype(np.float32),
+            "light_angles": self.light_angles.numpy().astype(np.float32),
+            "height_codes": self.height_codes.numpy().astype(np.uint16),
+        })
+        return arrays
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Write the model to one compact ``.npz`` file, atomically (temp file + rename)."""
+        path = Path(path)
+        arrays = self._arrays()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        try:
+            with os.fdopen(fd, "wb") as f:
+                np.savez_compressed(f, **arrays)
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        return path
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "BTFSAR":
+        """Read a model written by :meth:`save` (no pickle). Clear errors for bad files."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"no model file at {path}")
+        try:
+            # Our own handle: np.load leaks its file when the zip directory is unreadable.
+            with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+            raise ValueError(f"{path} is not a readable torchbtf model file (corrupt or truncated): {e}") from e
+        if "meta" not in arrays:
+            raise ValueError(f"{path} is not a torchbtf model file (no metadata)")
+        try:
+            meta = json.loads(arrays["meta"].tobytes().decode())
+        except (UnicodeDecodeError, json.JSONDecodeError) as e:
+            raise ValueError(f"{path}: corrupt model metadata: {e}") from e
+        if meta.get("format") != FORMAT:
+            raise ValueError(f"{path} is not a {FORMAT} file (format {meta.get('format')!r})")
+        if meta.get("version") != FORMAT_VERSION:
+            raise ValueError(f"{path} has format version {meta.get('version')!r}; this torchbtf reads version "
+                             f"{FORMAT_VERSION}")
+        missing = [k for k in ("labels", "representatives", "view_angles", "light_angles", "height_codes") if k not in arrays]
+        if missing:
+            raise ValueError(f"{path} is missing {missing}")
+        support = None if meta["support"] is None else Support.from_dict(meta["support"])
+        m = cls(n_clusters=meta["n_clusters"], levels=meta["levels"], factor=meta["factor"], support=support,
+                estimator=meta["estimator"], spectral=meta["spectral"], bins=meta["bins"], roller=meta["roller"],
+                periodic=meta["periodic"], progress=False)
+        tensors = {k[2:]: torch.from_numpy(v.copy()) for k, v in arrays.items() if k.startswith("p:")}
+        try:
+            m.params = MultiscaleParams.from_state(tensors, meta["params"])
+        except (KeyError, ValueError, TypeError) as e:
+            raise ValueError(f"{path}: corrupt model parameters: {e}") from e
+        m.labels = torch.from_numpy(arrays["labels"].astype(np.int64))
+        m.representatives = torch.from_numpy(arrays["representatives"].astype(np.int64))
+        m.view_angles = torch.from_numpy(arrays["view_angles"].astype(np.float64))
+        m.light_angles = torch.from_numpy(arrays["light_angles"].astype(np.float64))
+        lo, scale = meta["height_scale"]
+        m._set_codes(torch.from_numpy(arrays["height_codes"].astype(np.int32)), lo, scale)
+        m.encoding, m.channels = meta["encoding"], meta["channels"]
+        m.fit_size = tuple(meta["fit_size"])
+        m.fit_info = meta.get("fit_info", {})
+        if m.labels.shape != (m.view_angles.shape[0], m.light_angles.shape[0]):
+            raise ValueError(f"{path}: direction table {tuple(m.labels.shape)} does not match the angles")
+        return m
+
+    def nbytes(self) -> int:
+        """Bytes of the model file as :meth:`save` writes it."""
+        buf = _io.BytesIO()
+        np.savez_compressed(buf, **self._arrays())
+        return buf.getbuffer().nbytes
+
+    def compression_ratio(self, btf, path: str | os.PathLike | None = None) -> float:
+        """Bytes of the measured BTF as stored ÷ bytes of the model file (``path``, or as saved)."""
+        size = Path(path).stat().st_size if path is not None else self.nbytes()
+        return btf.nbytes_stored / size
+
+    def __repr__(self) -> str:
+        state = "unfitted" if self.params is None else f"fitted on {self.labels.shape[0]}x{self.labels.shape[1]} directions"
+        return (f"BTFSAR(n_clusters={self.n_clusters}, levels={self.levels}, factor={self.factor!r}, "
+                f"estimator={self.estimator!r}, {state})")

@@ -1,0 +1,753 @@
+"""The multispectral (3D) causal autoregressive model (Haindl's BTF-CAR), MODEL.md "3D CAR".
+
+``Y_r = γ X_r + e_r`` with ``Y_r ∈ R^d``, ``X_r`` the stacked vectors ``Y_{r⊕s}`` over a causal
+support (offsets already visited in raster order: ``s1 < 0`` or ``s1 = 0, s2 < 0``) and
+``e_r ~ N(0, Σ)`` with a full covariance. Written with one ``d×d`` matrix per offset,
+``Y_r = Σ_s A_s Y_{r⊕s} + e_r``; ``A_s[i, j]`` is the coefficient ``(i, j, s)`` of the support.
+
+Estimation is the analytical Bayesian (normal-Wishart) estimate: no iteration, no torus
+(only pixels whose whole support lies inside the image). Synthesis is the causal recursion,
+vectorised along wavefronts: with an integer ``w`` such that ``w·s1 + s2 < 0`` for every
+offset, all pixels with the same ``t = w·r1 + r2`` depend only on earlier wavefronts. In the
+skewed coordinates ``(t, r1)`` every neighbour is a fixed shift ``(w·s1 + s2, s1)``, so a
+wavefront step reads plain slices of one buffer: about ``w·H + W`` small batched matmuls.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from ..support import Support, is_causal
+from .base import (
+    FactorParams,
+    UnstableModelError,
+    check_images,
+    check_size,
+    register,
+    shrink_to_valid,
+)
+from .spectral import kl_basis, kl_inverse
+
+__all__ = [
+    "CAREstimator",
+    "CARParams",
+    "CARSynthesizer",
+    "car_fit",
+    "car_recursion",
+    "car_synthesize",
+    "car_transfer",
+    "wavefront_slope",
+]
+
+DEFAULT_TOL = 1e-4
+DEFAULT_PRIOR = 1e-6
+DEFAULT_BETA0 = 2.0
+CHECK_GRID = (128, 128)
+DEFAULT_MARGIN = 32
+
+
+# ---------------------------------------------------------------------------- helpers
+def _check_causal(support: Support) -> None:
+    bad = [(i, j, s) for i, j, s in support.terms if not is_causal(s)]
+    if bad:
+        raise ValueError(f"a CAR support must be causal (s1 < 0, or s1 == 0 and s2 < 0); offending terms {bad[:4]}")
+    if support.num_terms == 0:
+        raise ValueError("a CAR support needs at least one term")
+
+
+def _layout(support: Support) -> tuple[list[tuple[int, int]], list[int]]:
+    """Spatial offsets of ``X_r`` and, per support term, its column in ``γ`` (``k·d + j``)."""
+    offs = support.spatial_offsets()
+    pos = {s: k for k, s in enumerate(offs)}
+    d = support.planes
+    return offs, [pos[s] * d + j for i, j, s in support.terms]
+
+
+def _gamma(coef: torch.Tensor, support: Support) -> torch.Tensor:
+    """Dense ``γ (B, d, η·d)`` from the flat coefficients (zeros where the support has no term)."""
+    offs, cols = _layout(support)
+    d = support.planes
+    B = coef.shape[0]
+    g = coef.new_zeros(B, d * len(offs) * d)
+    rows = [i for i, j, s in support.terms]
+    g[:, [r * len(offs) * d + c for r, c in zip(rows, cols)]] = coef
+    return g.reshape(B, d, len(offs) * d)
+
+
+def wavefront_slope(offsets) -> int:
+    """Smallest ``w >= 0`` with ``w·s1 + s2 < 0`` for every causal offset ``s``."""
+    w = 0
+    for s1, s2 in offsets:
+        if s1 < 0:
+            w = max(w, math.floor(s2 / -s1) + 1)
+        elif not (s1 == 0 and s2 < 0):
+            raise ValueError(f"offset {(s1, s2)} is not causal")
+    return w
+
+
+def car_transfer(coef: torch.Tensor, support: Support, size) -> torch.Tensor:
+    """``B_t = I − Σ_s A_s exp(+i ω_st)`` on the full frequency grid of ``size``.
+
+    Shape:
+        coef ``(B, T)`` → complex128 ``(B, H, W, d, d)``.
+    """
+    H, W = check_size(size)
+    offs, _ = _layout(support)
+    d = support.planes
+    g = _gamma(coef.to(torch.float64), support).reshape(-1, d, len(offs), d).to(torch.complex128)
+    w1 = 2 * math.pi * torch.arange(H, dtype=torch.float64, device=coef.device) / H
+    w2 = 2 * math.pi * torch.arange(W, dtype=torch.float64, device=coef.device) / W
+    s = torch.tensor(offs, dtype=torch.float64, device=coef.device)
+    ph = torch.exp(1j * (s[:, 0, None, None] * w1[:, None] + s[:, 1, None, None] * w2[None, :]))  # (η, H, W)
+    A = torch.einsum("bikj,khw->bhwij", g, ph)
+    return torch.eye(d, dtype=torch.complex128, device=coef.device) - A
+
+
+def _spectral_radius(coef: torch.Tensor, support: Support, n_freq: int = 16) -> torch.Tensor:
+    """Largest spectral radius of the recursion's companion matrices, ``(B,)``.
+
+    The causal (non-symmetric half-plane) recursion is stable iff (a) the within-row filter
+    ``I − Σ_{s1=0} A_s z^{s2}`` is a stable 1-D AR and (b) for every column frequency ``ω2``
+    the row-to-row AR ``M0(ω2)^{-1} Σ_{s1=−k} A_s e^{iω2 s2}`` is stable; both are spectral
+    radii of companion matrices below 1. (b) is evaluated on ``n_freq`` frequencies; a
+    non-zero ``det B_t`` on the full grid keeps the roots from crossing in between.
+    """
+    offs, _ = _layout(support)
+    d = support.planes
+    g = _gamma(coef.to(torch.float64), support).reshape(-1, d, len(offs), d)  # (B, i, k, j)
+    B = g.shape[0]
+    dev = coef.device
+    eye = torch.eye(d, dtype=torch.float64, device=dev)
+
+    def companion(blocks: list[torch.Tensor]) -> torch.Tensor:
+        K = len(blocks)
+        top = torch.cat(blocks, dim=-1)  # (..., d, K d)
+        if K == 1:
+            return top
+        lead = top.shape[:-2]
+        low = torch.cat([torch.eye(d * (K - 1), dtype=top.dtype, device=dev).expand(*lead, -1, -1),
+                         top.new_zeros(*lead, d * (K - 1), d)], dim=-1)
+        return torch.cat([top, low], dim=-2)
+
+    radius = torch.zeros(B, dtype=torch.float64, device=dev)
+    row = {-s2: k for k, (s1, s2) in enumerate(offs) if s1 == 0}
+    if row:
+        K = max(row)
+        blocks = [g[:, :, row[m], :] if m in row else g.new_zeros(B, d, d) for m in range(1, K + 1)]
+        radius = torch.maximum(radius, torch.linalg.eigvals(companion(blocks)).abs().amax(-1))
+    up = [k for k, (s1, s2) in enumerate(offs) if s1 < 0]
+    if up:
+        w2 = 2 * math.pi * torch.arange(n_freq, dtype=torch.float64, device=dev) / n_freq
+        gc = g.to(torch.complex128)
+        ph = torch.exp(1j * torch.tensor([s2 for s1, s2 in offs], dtype=torch.float64, device=dev)[:, None] * w2)
+        M0 = eye.to(torch.complex128).expand(B, n_freq, d, d).clone()
+        for k, (s1, s2) in enumerate(offs):
+            if s1 == 0:
+                M0 = M0 - gc[:, None, :, k, :] * ph[k][None, :, None, None]
+        K = max(-offs[k][0] for k in up)
+        blocks = []
+        for m in range(1, K + 1):
+            blk = gc.new_zeros(B, n_freq, d, d)
+            for k in up:
+                if offs[k][0] == -m:
+                    blk = blk + gc[:, None, :, k, :] * ph[k][None, :, None, None]
+            blocks.append(torch.linalg.solve(M0, blk))
+        radius = torch.maximum(radius, torch.linalg.eigvals(companion(blocks)).abs().amax(-1).amax(-1))
+    return radius
+
+
+def _det_inv(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Determinant and inverse of ``(..., d, d)`` matrices; closed forms for d ≤ 3.
+
+    Batched LAPACK calls on thousands of 3×3 matrices cost far more than these few
+    elementwise products.
+    """
+    d = m.shape[-1]
+    if d == 1:
+        det = m[..., 0, 0]
+        return det, (1 / det)[..., None, None]
+    if d == 2:
+        a, b, c, e = m[..., 0, 0], m[..., 0, 1], m[..., 1, 0], m[..., 1, 1]
+        det = a * e - b * c
+        adj = torch.stack([torch.stack([e, -b], -1), torch.stack([-c, a], -1)], -2)
+        return det, adj / det[..., None, None]
+    if d == 3:
+        def c(i, j):  # cofactor (i, j)
+            r = [k for k in range(3) if k != i]
+            q = [k for k in range(3) if k != j]
+            v = m[..., r[0], q[0]] * m[..., r[1], q[1]] - m[..., r[0], q[1]] * m[..., r[1], q[0]]
+            return v if (i + j) % 2 == 0 else -v
+        cof = [[c(i, j) for j in range(3)] for i in range(3)]
+        det = m[..., 0, 0] * cof[0][0] + m[..., 0, 1] * cof[0][1] + m[..., 0, 2] * cof[0][2]
+        adj = torch.stack([torch.stack([cof[j][i] for j in range(3)], -1) for i in range(3)], -2)
+        return det, adj / det[..., None, None]
+    return torch.linalg.det(m), torch.linalg.inv(m)
+
+
+def _char_poly(A: torch.Tensor) -> list[torch.Tensor]:
+    """Coefficients ``p_k`` of ``det(I − c·A) = Σ_k p_k c^k`` for ``(..., d, d)`` matrices.
+
+    Closed forms (trace, principal minors, determinant) for d ≤ 3, from the eigenvalues
+    otherwise. With them the determinant of any shrunk model ``c·A`` on the whole frequency
+    grid is a few elementwise products, so the bisection of :func:`shrink_to_valid` is cheap.
+    """
+    d = A.shape[-1]
+    one = torch.ones_like(A[..., 0, 0])
+    if d == 1:
+        return [one, -A[..., 0, 0]]
+    if d == 2:
+        det = A[..., 0, 0] * A[..., 1, 1] - A[..., 0, 1] * A[..., 1, 0]
+        return [one, -(A[..., 0, 0] + A[..., 1, 1]), det]
+    if d == 3:
+        tr = A[..., 0, 0] + A[..., 1, 1] + A[..., 2, 2]
+        e2 = sum(A[..., i, i] * A[..., j, j] - A[..., i, j] * A[..., j, i] for i, j in ((0, 1), (0, 2), (1, 2)))
+        det = (A[..., 0, 0] * (A[..., 1, 1] * A[..., 2, 2] - A[..., 1, 2] * A[..., 2, 1])
+               - A[..., 0, 1] * (A[..., 1, 0] * A[..., 2, 2] - A[..., 1, 2] * A[..., 2, 0])
+               + A[..., 0, 2] * (A[..., 1, 0] * A[..., 2, 1] - A[..., 1, 1] * A[..., 2, 0]))
+        return [one, -tr, e2, -det]
+    lam = torch.linalg.eigvals(A)
+    p = [one] + [torch.zeros_like(one) for _ in range(d)]
+    for k in range(d):  # multiply by (1 − c λ_k)
+        for m in range(k + 1, 0, -1):
+            p[m] = p[m] - lam[..., k] * p[m - 1]
+    return p
+
+
+def _det_grid(coef: torch.Tensor, support: Support, size=CHECK_GRID):
+    """``c ↦ min_t |det(I − c Σ_s A_s e^{iω_st})|`` per batch entry, ``(B,)``."""
+    Bt = car_transfer(coef, support, size)
+    A = torch.eye(support.planes, dtype=Bt.dtype, device=Bt.device) - Bt
+    p = _char_poly(A)
+
+    def at(c: float) -> torch.Tensor:
+        v = p[-1]
+        for q in reversed(p[:-1]):  # Horner
+            v = v * c + q
+        return v.abs().flatten(1).amin(1)
+    return at
+
+
+def _validity(coef: torch.Tensor, support: Support, size=CHECK_GRID) -> tuple[torch.Tensor, torch.Tensor]:
+    """``min_t |det B_t|`` on the grid of ``size`` and the recursion's spectral radius, each ``(B,)``."""
+    return _det_grid(coef, support, size)(1.0), _spectral_radius(coef, support)
+
+
+def _measure_fn(coef: torch.Tensor, support: Support):
+    """``c ↦`` validity number of the shrunk model for :func:`shrink_to_valid`: ``min |det|``
+    on the check grid, or −1 where the recursion diverges (spectral radius ≥ 1)."""
+    det = _det_grid(coef, support)
+
+    def measure(c: float) -> torch.Tensor:
+        d = det(c)
+        return torch.where(_spectral_radius(coef * c, support) < 1.0, d, torch.full_like(d, -1.0))
+    return measure
+
+
+def _check_texture(G: torch.Tensor, n: int, mean: torch.Tensor, basis: torch.Tensor | None) -> None:
+    """Raise ValueError for a constant plane (variance 0 up to rounding): nothing to model.
+
+    The plane variances come for free from the diagonal of the Gram matrix (the first C
+    entries are ``Σ_r Y_r²`` of the centred, possibly KL-rotated, planes).
+    """
+    C = mean.shape[1]
+    var = torch.diagonal(G, dim1=1, dim2=2)[:, :C] / n
+    if basis is not None:  # back to the colour planes: var_i = Σ_k U_ik² var_k
+        var = torch.einsum("bik,bk->bi", basis.to(torch.float64) ** 2, var)
+    m = mean.to(torch.float64)
+    flat = var <= 1e-10 * (m * m + var)
+    if flat.any():
+        b, c = flat.nonzero()[0].tolist()
+        raise ValueError(f"image {b} plane {c} is constant (variance {float(var[b, c]):.3g}): "
+                         "a random-field model needs texture")
+
+
+# ---------------------------------------------------------------------------- params
+@dataclasses.dataclass(frozen=True)
+class CARParams(FactorParams):
+    """Fitted CAR parameters, batched over images.
+
+    Attributes
+    ----------
+    coef : Tensor ``(B, T)``
+        Coefficients ``A_s[i, j]`` in the order of ``support.terms`` (causal offsets).
+    noise_cov : Tensor ``(B, C, C)``
+        Full covariance ``Σ`` of the driving noise (diagonal for ``pca2d``: independent planes).
+    mean : Tensor ``(B, C)``
+        Per-plane mean, added back after synthesis.
+    support : Support
+    basis : Tensor ``(B, C, C)`` or None
+        KL basis of the ``pca2d`` variant (``Y = basis @ Z + mean``), None for ``3d``.
+    shrink : Tensor ``(B,)`` or None
+        Factor the coefficients were multiplied by to make the model valid.
+    spectral : str
+        ``"3d"`` or ``"pca2d"``.
+    beta : float or None
+        Posterior degrees of freedom ``β = β0 + n − 1`` of the Bayesian estimate.
+
+    Examples
+    --------
+    >>> p = CAREstimator(Support.nearest(1, planes=1, kind="causal"))(torch.rand(1, 1, 16, 16))
+    >>> list(p.to_dict()["coef"])
+    [(0, 0, (-1, 0))]
+    """
+
+    model: ClassVar[str] = "car"
+    coef: torch.Tensor
+    noise_cov: torch.Tensor
+    mean: torch.Tensor
+    support: Support
+    basis: torch.Tensor | None = None
+    shrink: torch.Tensor | None = None
+    spectral: str = "3d"
+    beta: float | None = None
+
+    def __post_init__(self):
+        _check_causal(self.support)
+        if self.coef.dim() != 2 or self.coef.shape[1] != self.support.num_terms:
+            raise ValueError(f"coef must be (B, {self.support.num_terms}), got {tuple(self.coef.shape)}")
+        B, C = self.coef.shape[0], self.support.planes
+        if tuple(self.noise_cov.shape) != (B, C, C):
+            raise ValueError(f"noise_cov must be ({B}, {C}, {C}), got {tuple(self.noise_cov.shape)}")
+        if tuple(self.mean.shape) != (B, C):
+            raise ValueError(f"mean must be ({B}, {C}), got {tuple(self.mean.shape)}")
+        if not (torch.isfinite(self.coef).all() and torch.isfinite(self.noise_cov).all()):
+            raise ValueError("coef / noise_cov contain NaN/Inf")
+        if self.basis is not None and tuple(self.basis.shape) != (B, C, C):
+            raise ValueError(f"basis must be ({B}, {C}, {C}), got {tuple(self.basis.shape)}")
+        if self.spectral not in ("3d", "pca2d"):
+            raise ValueError(f"spectral must be '3d' or 'pca2d', got {self.spectral!r}")
+
+    @property
+    def channels(self) -> int:
+        return self.support.planes
+
+    @property
+    def sigma2(self) -> torch.Tensor:
+        """Per-plane noise variances, the diagonal of ``noise_cov`` ``(B, C)``."""
+        return torch.diagonal(self.noise_cov, dim1=1, dim2=2)
+
+    def to_dict(self, b: int = 0) -> dict[str, Any]:
+        """Plain floats of image ``b``: ``coef`` keyed ``(i, j, (s1, s2))``, ``sigma2``, ``noise_cov``, ``mean``."""
+        c = self.coef[b].tolist()
+        out = {"coef": {(i, j, s): c[k] for k, (i, j, s) in enumerate(self.support.terms)},
+               "sigma2": self.sigma2[b].tolist(), "noise_cov": self.noise_cov[b].tolist(),
+               "mean": self.mean[b].tolist(), "spectral": self.spectral}
+        if self.basis is not None:
+            out["basis"] = self.basis[b].tolist()
+        if self.shrink is not None:
+            out["shrink"] = float(self.shrink[b])
+        return out
+
+    def transfer(self, size) -> torch.Tensor:
+        """``B_t = I − Σ_s A_s exp(+i ω_st)`` on the full grid of ``size``: ``(B, H, W, C, C)`` complex128."""
+        return car_transfer(self.coef, self.support, size)
+
+    def stability(self, size=None) -> dict[str, torch.Tensor]:
+        """``min_abs_det``, ``cond`` (of ``B_t`` on the grid of ``size``, default 128×128) and
+        ``spectral_radius`` of the causal recursion (stable iff < 1), each ``(B,)`` float64."""
+        m = self.transfer(size or CHECK_GRID)
+        det, rad = _validity(self.coef, self.support, size or CHECK_GRID)
+        sv = torch.linalg.svdvals(m)
+        cond = (sv[..., 0] / sv[..., -1].clamp_min(1e-300)).flatten(1).amax(1)
+        return {"min_abs_det": det, "cond": cond, "spectral_radius": rad}
+
+    def spectral_density(self, size) -> torch.Tensor:
+        """``S_t = B_t^{-1} Σ B_t^{-H}`` (rotated back by the KL basis for ``pca2d``), ``(B, H, W, C, C)``."""
+        _, inv = _det_inv(self.transfer(size))
+        S = inv @ self.noise_cov.to(torch.complex128)[:, None, None] @ inv.conj().transpose(-1, -2)
+        if self.basis is not None:
+            U = self.basis.to(torch.complex128)[:, None, None]
+            S = U @ S @ U.transpose(-1, -2)
+        return S
+
+
+# ---------------------------------------------------------------------------- estimation
+def _margins(offs) -> tuple[int, int, int, int]:
+    """Rows above/below and columns left/right that the offsets reach out of a pixel."""
+    return (max(0, max(-s1 for s1, _ in offs)), max(0, max(s1 for s1, _ in offs)),
+            max(0, max(-s2 for _, s2 in offs)), max(0, max(s2 for _, s2 in offs)))
+
+
+def car_gram(x: torch.Tensor, support: Support, mean: torch.Tensor | None = None,
+             basis: torch.Tensor | None = None, block: int = 64) -> tuple[torch.Tensor, int]:
+    """``Σ_r [Y_r; X_r][Y_r; X_r]^T`` over the pixels whose whole support is inside the image.
+
+    ``Y = basis^T (x − mean)`` (KL planes) or ``x − mean``, formed in float64 block by block of
+    rows, so the stacked shifted copies stay in cache instead of one 12-plane copy of the
+    whole image. ``X_r`` stacks ``Y_{r⊕s}`` over ``support.spatial_offsets()`` (plane fastest).
+
+    Shape:
+        x ``(B, C, H, W)``; mean ``(B, C)``; basis ``(B, C, C)``; returns float64
+        ``(B, C(1+η), C(1+η))`` and the number n of pixels used.
+    """
+    B, C, H, W = x.shape
+    offs = support.spatial_offsets()
+    top, bot, left, right = _margins(offs)
+    h, w = H - top - bot, W - left - right
+    if h < 1 or w < 1:
+        raise ValueError(f"image {H}x{W} is too small for the support (radius {support.radius})")
+    m = (1 + len(offs)) * C
+    V = torch.zeros(B, m, m, dtype=torch.float64, device=x.device)
+    mu = None if mean is None else mean.to(torch.float64)[..., None, None]
+    Ut = None if basis is None else basis.to(torch.float64).transpose(1, 2)
+    for r0 in range(top, H - bot, block):
+        r1 = min(H - bot, r0 + block)
+        yb = x[:, :, r0 - top:r1 + bot].to(torch.float64)
+        if mu is not None:
+            yb = yb - mu
+        if Ut is not None:
+            yb = torch.einsum("bdc,bchw->bdhw", Ut, yb)
+        nb = r1 - r0
+        views = [yb[:, :, top + s1:top + s1 + nb, left + s2:W - right + s2] for s1, s2 in [(0, 0)] + offs]
+        D = torch.stack(views, dim=1).reshape(B, m, nb * w)
+        V.baddbmm_(D, D.transpose(1, 2))
+    return V, h * w
+
+
+def _with_prior(V: torch.Tensor, prior) -> torch.Tensor:
+    m = V.shape[-1]
+    if isinstance(prior, torch.Tensor):
+        if tuple(prior.shape) != (m, m):
+            raise ValueError(f"prior V0 must be ({m}, {m}), got {tuple(prior.shape)}")
+        return V + prior.to(V)
+    return V + float(prior) * torch.eye(m, dtype=V.dtype, device=V.device)
+
+
+def _lambda(V: torch.Tensor, coef: torch.Tensor, support: Support) -> torch.Tensor:
+    """``λ = [I, −γ] V [I, −γ]^T`` (symmetrised), ``(B, C, C)``."""
+    B, C = V.shape[0], support.planes
+    P = torch.cat([torch.eye(C, dtype=V.dtype, device=V.device).expand(B, C, C), -_gamma(coef, support)], dim=2)
+    lam = P @ V @ P.transpose(1, 2)
+    return 0.5 * (lam + lam.transpose(1, 2))
+
+
+def _solve(V: torch.Tensor, support: Support) -> torch.Tensor:
+    """Per plane ``γ̂_i = V_x^{-1} V_xy`` on that plane's regressors; ``(B, T)`` in terms order."""
+    B, C = V.shape[0], support.planes
+    _, cols = _layout(support)
+    Vxy, Vx = V[:, C:, :C], V[:, C:, C:]
+    coef = V.new_zeros(B, support.num_terms)
+    k = 0
+    for i in range(C):
+        idx = [cols[t] for t, (a, _, _) in enumerate(support.terms) if a == i]
+        n_i = len(idx)
+        if n_i:
+            sel = torch.tensor(idx, device=V.device)
+            G = Vx.index_select(1, sel).index_select(2, sel)
+            rhs = Vxy.index_select(1, sel)[:, :, i]
+            sol = torch.linalg.solve(G, rhs.unsqueeze(-1)).squeeze(-1)
+            if not torch.isfinite(sol).all():
+                raise ValueError(f"non-finite CAR estimate for plane {i}: ill-conditioned normal equations")
+            coef[:, k:k + n_i] = sol
+        k += n_i
+    return coef
+
+
+def car_fit(z: torch.Tensor, support: Support, prior: float | torch.Tensor = DEFAULT_PRIOR,
+            beta0: float = DEFAULT_BETA0) -> dict[str, Any]:
+    """Analytical Bayesian CAR estimate from zero-mean planes (functional core of :class:`CAREstimator`).
+
+    ``V = Σ_r [Y_r; X_r][Y_r; X_r]^T + V0`` over the pixels whose whole support is inside the
+    image (no torus); per plane ``γ̂_i = V_x^{-1} V_xy`` restricted to that plane's regressors
+    (for a support where every plane uses every plane at every offset this is the joint
+    estimate ``γ̂^T = V_x^{-1} V_xy``); ``Σ̂ = λ / β`` with ``λ = [I, −γ̂] V [I, −γ̂]^T`` (equal to
+    ``V_y − V_xy^T V_x^{-1} V_xy`` in the joint case) and ``β = β0 + n − 1``.
+
+    Shape:
+        z ``(B, C, H, W)``; returns ``coef (B, T)``, ``noise_cov (B, C, C)`` float64, ``beta``
+        and ``V`` (prior included).
+    """
+    G, n = car_gram(z, support)
+    return _fit_from_gram(G, n, support, prior, beta0)
+
+
+def _fit_from_gram(G: torch.Tensor, n: int, support: Support, prior, beta0: float) -> dict[str, Any]:
+    V = _with_prior(G, prior)
+    coef = _solve(V, support)
+    beta = float(beta0) + n - 1
+    return {"coef": coef, "noise_cov": _lambda(V, coef, support) / beta, "beta": beta, "V": V}
+
+
+class CAREstimator(nn.Module):
+    """Estimate 3D CAR parameters (analytical Bayesian estimate) from an image batch.
+
+    Parameters
+    ----------
+    support : Support, optional
+        Causal support. Default ``Support.nearest(3, planes=C, kind="causal")``: offsets
+        ``(-1, 0), (0, -1), (-1, -1)``, every plane on every plane (the paper's "3 neighbours").
+    prior : float or Tensor
+        The normal-Wishart prior ``V0``: a float ``v`` means ``v·I`` (default ``1e-6``, a weak
+        ridge that keeps ``V_x`` invertible and is negligible against ``Σ_r X X^T`` for any real
+        texture), or a full ``(C(1+η), C(1+η))`` matrix.
+    beta0 : float
+        Prior degrees of freedom ``β0 > 1`` (default 2); ``Σ̂ = λ / (β0 + n − 1)``.
+    spectral : {"3d", "pca2d"}
+        ``"pca2d"``: KL-decorrelate the planes and fit independent 2D models (the support's
+        diagonal pairs; independent noise).
+    stabilize : bool
+        If the fit is invalid (``min |det B_t| < tol`` on a 128×128 grid, or a diverging
+        recursion), shrink the coefficients just enough (to ``10·tol``) instead of raising.
+    tol : float
+        Validity tolerance on ``min_t |det B_t|``.
+
+    Shape:
+        ``forward(x)``: ``x (B, C, H, W)`` → :class:`CARParams` batched over B, in x's dtype.
+
+    Examples
+    --------
+    >>> p = CAREstimator()(torch.rand(2, 3, 32, 32))
+    >>> p.coef.shape, p.noise_cov.shape
+    (torch.Size([2, 27]), torch.Size([2, 3, 3]))
+    """
+
+    def __init__(self, support: Support | None = None, prior: float | torch.Tensor = DEFAULT_PRIOR,
+                 beta0: float = DEFAULT_BETA0, spectral: str = "3d", stabilize: bool = False,
+                 tol: float = DEFAULT_TOL):
+        super().__init__()
+        if spectral not in ("3d", "pca2d"):
+            raise ValueError(f"spectral must be '3d' or 'pca2d', got {spectral!r}")
+        if support is not None:
+            if not isinstance(support, Support):
+                raise TypeError(f"support must be a Support, got {type(support).__name__}")
+            _check_causal(support)
+        if not beta0 > 1:
+            raise ValueError(f"beta0 must be > 1, got {beta0!r}")
+        if not isinstance(prior, torch.Tensor) and not float(prior) >= 0:
+            raise ValueError(f"prior must be a non-negative float or a matrix, got {prior!r}")
+        self.support, self.prior, self.beta0 = support, prior, float(beta0)
+        self.spectral, self.stabilize, self.tol = spectral, stabilize, float(tol)
+
+    def _support_for(self, C: int) -> Support:
+        sup = self.support or Support.nearest(3, planes=C, kind="causal")
+        if sup.planes != C:
+            raise ValueError(f"support is for {sup.planes} planes but the images have {C} channels")
+        if self.spectral == "pca2d":
+            sup = sup.diagonal()
+            _check_causal(sup)
+        return sup
+
+    def forward(self, x: torch.Tensor) -> CARParams:
+        support = self._support_for(x.shape[-3] if x.dim() >= 3 else 0)
+        x = check_images(x, min_size=2 * support.radius + 2)
+        if self.spectral == "pca2d":
+            mean, basis = kl_basis(x)
+        else:
+            mean, basis = x.mean(dim=(-2, -1), dtype=torch.float64), None
+        G, n = car_gram(x, support, mean, basis)
+        _check_texture(G, n, mean, basis)
+        fit = _fit_from_gram(G, n, support, self.prior, self.beta0)
+        coef, cov = fit["coef"], fit["noise_cov"]
+        if self.spectral == "pca2d":
+            cov = torch.diag_embed(torch.diagonal(cov, dim1=1, dim2=2))  # independent 2D models
+        shrink = torch.ones(coef.shape[0], dtype=torch.float64, device=coef.device)
+        m1 = _measure_fn(coef, support)(1.0)
+        bad = m1 < self.tol
+        if bad.any():
+            if not self.stabilize:
+                b = int(bad.nonzero()[0])
+                if float(m1[b]) < 0:
+                    rad = float(_spectral_radius(coef[b:b + 1], support)[0])
+                    what = f"the causal recursion diverges: spectral radius {rad:.6g} (must be < 1)"
+                else:
+                    what = f"min_t |det B_t| = {float(m1[b]):.3g} < tolerance {self.tol:g}"
+                raise UnstableModelError(f"fitted CAR model of image {b} is unstable: {what}; "
+                                         "pass stabilize=True to shrink the coefficients")
+            for b in bad.nonzero().flatten().tolist():
+                shrink[b] = shrink_to_valid(_measure_fn(coef[b:b + 1], support), 10 * self.tol, steps=24)
+            coef = coef * shrink[:, None]
+            # Σ̂ must be the residual covariance of the shrunk coefficients.
+            cov = _lambda(fit["V"], coef, support) / fit["beta"]
+            if self.spectral == "pca2d":
+                cov = torch.diag_embed(torch.diagonal(cov, dim1=1, dim2=2))
+        dt = x.dtype
+        return CARParams(coef=coef.to(dt), noise_cov=cov.to(dt), mean=mean.to(dt), support=support,
+                         basis=None if basis is None else basis.to(dt), shrink=shrink.to(dt),
+                         spectral=self.spectral, beta=fit["beta"])
+
+    def extra_repr(self) -> str:
+        return f"spectral={self.spectral!r}, stabilize={self.stabilize}, tol={self.tol:g}, support={self.support!r}"
+
+
+# ---------------------------------------------------------------------------- synthesis
+def car_recursion(coef: torch.Tensor, support: Support, noise: torch.Tensor,
+                  guard: float | None = None) -> torch.Tensor:
+    """Run ``Y_r = Σ_s A_s Y_{r⊕s} + e_r`` in raster order on a rectangle, zero outside it.
+
+    Vectorised along wavefronts ``t = w·r1 + r2`` (:func:`wavefront_slope`): the field is kept
+    in skewed coordinates ``Z[t, r1]``, where every neighbour is a constant shift, so each of
+    the ``w·(H − 1) + W`` steps is one gather of a small strided window and one matmul.
+
+    Parameters
+    ----------
+    coef : Tensor ``(B, T)``
+        Coefficients in ``support.terms`` order.
+    support : Support
+        Causal support.
+    noise : Tensor ``(B, C, H, W)``
+        The driving noise ``e`` (already coloured by ``Σ^{1/2}``).
+    guard : float, optional
+        Raise :class:`UnstableModelError` if any ``|Y|`` exceeds it (divergence guard; checked
+        on every 256th wavefront and on the result).
+
+    Shape:
+        returns ``(B, C, H, W)`` in noise's dtype.
+
+    Examples
+    --------
+    >>> sup = Support.nearest(3, planes=1, kind="causal")
+    >>> y = car_recursion(torch.tensor([[0.3, 0.3, -0.1]]), sup, torch.randn(1, 1, 8, 8))
+    >>> y.shape
+    torch.Size([1, 1, 8, 8])
+    """
+    B, C, H, W = noise.shape
+    dt, dev = noise.dtype, noise.device
+    offs, _ = _layout(support)
+    w = wavefront_slope(offs)
+    d = support.planes
+    if C != d:
+        raise ValueError(f"noise has {C} planes but the support has {d}")
+    g = _gamma(coef.to(dt), support).reshape(B, d, len(offs), d)  # (B, i, k, j)
+    T = w * (H - 1) + W
+    delta = [w * s1 + s2 for s1, s2 in offs]  # wavefront shift of each neighbour (< 0)
+    pt = -min(delta)
+    pr = max(abs(s1) for s1, _ in offs)
+    Hp = H + 2 * pr
+    Z = torch.zeros(pt + T, B, Hp, C, dtype=dt, device=dev)
+    # Every neighbour of the pixels of wavefront t lies in the window of wavefronts
+    # t + δmin .. t + δmax and r1 shifts amin .. amax: one strided view (n, G, K·C) of Z reads
+    # them all, flattened to (n, G·K·C) and multiplied by the matching (zero-padded) layout of
+    # γ — one matmul per step whatever the support.
+    dmin, dmax = min(delta), max(delta)
+    amin, amax = min(s1 for s1, _ in offs), max(s1 for s1, _ in offs)
+    G, K = dmax - dmin + 1, amax - amin + 1
+    blk = g.new_zeros(B, G, K, d, d)  # (B, δ, shift, j, i)
+    for k, (s1, _) in enumerate(offs):
+        blk[:, delta[k] - dmin, s1 - amin] = g[:, :, k, :].transpose(1, 2)
+    blk = blk.reshape(B, G * K * d, d)
+    sT, sB = B * Hp * C, Hp * C
+    # The image pixels inside the skewed buffer: Y[b, c, r1, r2] = Z[pt + w r1 + r2, b, pr + r1, c].
+    # The noise is written there first, so a step only adds γ X to its wavefront (entries
+    # outside the rectangle stay zero: the boundary condition).
+    image = Z.as_strided((B, C, H, W), (sB, 1, w * sT + C, sT), pt * sT + pr * C)
+    image.copy_(noise)
+    single = B == 1
+    blk0 = blk[0]
+    GKC = G * K * C
+    check = 256
+    for t in range(T):
+        # Rows r1 of wavefront t that are inside the rectangle: 0 <= t − w r1 < W.
+        lo = 0 if w == 0 else max(0, -((W - 1 - t) // w))
+        hi = H if w == 0 else min(H, t // w + 1)
+        n = hi - lo
+        o_out = (pt + t) * sT + (pr + lo) * C
+        o_x = (pt + t + dmin) * sT + (pr + lo + amin) * C
+        # Views by as_strided on the flat storage: cheaper per step than multi-dim indexing;
+        # 2-D addmm has less per-call overhead than baddbmm.
+        if single:
+            out = Z.as_strided((n, C), (C, 1), o_out)
+            out.addmm_(Z.as_strided((n, G, K * C), (C, sT, 1), o_x).reshape(n, GKC), blk0)
+        else:
+            out = Z.as_strided((B, n, C), (sB, C, 1), o_out)
+            out.baddbmm_(Z.as_strided((B, n, G, K * C), (sB, C, sT, 1), o_x).reshape(B, n, GKC), blk)
+        if guard is not None and t % check == check - 1:
+            _guard(out, guard)  # early exit on a diverging recursion; the output is checked below
+    out = image.contiguous()
+    if guard is not None:
+        _guard(out, guard)
+    return out
+
+
+def _guard(z: torch.Tensor, limit: float) -> None:
+    lo, hi = torch.aminmax(z)
+    m = max(-float(lo), float(hi))
+    if not math.isfinite(m) or m > limit:
+        raise UnstableModelError(f"the CAR recursion diverges: |Y| reached {float(m):.3g} > guard {limit:.3g}")
+
+
+def _stationary_std(params: CARParams) -> torch.Tensor:
+    """Largest marginal standard deviation of the (KL) planes, from the spectral density on a 32² grid."""
+    _, inv = _det_inv(car_transfer(params.coef, params.support, (32, 32)))
+    S = inv @ params.noise_cov.to(torch.complex128)[:, None, None] @ inv.conj().transpose(-1, -2)
+    return torch.diagonal(S.real.mean((1, 2)), dim1=-2, dim2=-1).amax().clamp_min(0).sqrt()
+
+
+def car_synthesize(params: CARParams, size, generator: torch.Generator | None = None,
+                   margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3) -> torch.Tensor:
+    """Draw one CAR field per batch entry by the causal recursion (functional core).
+
+    The recursion runs on ``(H + margin) × (W + 2·margin)`` from zeros and the start-up
+    margin (top, left, right) is discarded, so the output is (close to) stationary.
+
+    Shape:
+        returns ``(B, C, H, W)`` in ``params.dtype``.
+
+    Raises
+    ------
+    UnstableModelError
+        if ``min |det B_t| < tol``, the recursion's spectral radius is ≥ 1, or the recursion
+        exceeds ``guard`` stationary standard deviations.
+    """
+    H, W = check_size(size)
+    if not isinstance(margin, int) or margin < 0:
+        raise ValueError(f"margin must be a non-negative int, got {margin!r}")
+    # A 64² grid (a subgrid of the estimator's 128² check grid, so a stabilized fit passes).
+    det, rad = _validity(params.coef, params.support, (64, 64))
+    if (det < tol).any() or (rad >= 1).any():
+        b = int(((det < tol) | (rad >= 1)).nonzero()[0])
+        raise UnstableModelError(
+            f"CAR params of batch entry {b} are invalid: min_t |det B_t| = {float(det[b]):.3g} "
+            f"(tolerance {tol:g}), recursion spectral radius {float(rad[b]):.4g} (must be < 1)")
+    dt, dev = params.dtype, params.device
+    B, C = params.mean.shape
+    He, We = H + margin, W + 2 * margin
+    L = torch.linalg.cholesky(params.noise_cov.to(torch.float64)).to(dt)
+    eps = torch.randn(B, He, We, C, generator=generator, dtype=dt, device=dev)
+    e = (eps @ L.transpose(1, 2)[:, None]).permute(0, 3, 1, 2)
+    limit = guard * float(_stationary_std(params))
+    z = car_recursion(params.coef, params.support, e, guard=limit)[:, :, margin:, margin:margin + W]
+    if params.basis is not None:
+        return kl_inverse(z, params.mean, params.basis)
+    return z + params.mean.to(dt)[..., None, None]
+
+
+class CARSynthesizer(nn.Module):
+    """Synthesize CAR fields of any size by the wavefront-vectorised causal recursion.
+
+    Parameters
+    ----------
+    margin : int
+        Start-up margin (rows on top, columns left and right) synthesized and discarded.
+    tol : float
+        Validity tolerance on ``min_t |det B_t|`` (below it synthesis raises).
+    guard : float
+        Divergence guard, in stationary standard deviations.
+
+    Shape:
+        ``forward(params, size=(H, W), generator=None)`` → ``(B, C, H, W)`` in params' dtype.
+
+    Examples
+    --------
+    >>> p = CAREstimator()(torch.rand(1, 3, 32, 32))
+    >>> CARSynthesizer()(p, (64, 48), generator=torch.Generator().manual_seed(0)).shape
+    torch.Size([1, 3, 64, 48])
+    """
+
+    def __init__(self, margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3):
+        super().__init__()
+        self.margin, self.tol, self.guard = margin, float(tol), float(guard)
+
+    def forward(self, params: CARParams, size=(256, 256), generator: torch.Generator | None = None) -> torch.Tensor:
+        if not isinstance(params, CARParams):
+            raise TypeError(f"expected CARParams, got {type(params).__name__}")
+        return car_synthesize(params, size, generator, self.margin, self.tol, self.guard)
+
+    def extra_repr(self) -> str:
+        return f"margin={self.margin}, tol={self.tol:g}"
+
+
+register("car", CAREstimator, CARSynthesizer, CARParams)

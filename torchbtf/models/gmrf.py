@@ -1,0 +1,441 @@
+"""The Gaussian Markov random field (symmetric, non-causal) factor model, MODEL.md "GMRF".
+
+Per decorrelated plane (the ``pca2d`` variant, MODEL.md "2D variants")::
+
+    Y_r = Σ_{s ∈ half} a_s (Y_{r⊕s} + Y_{r⊖s}) + e_r,    E[e_r e_{r⊕s}] = −σ² a_s,
+
+a conditional (Besag) autoregression: ``E[Y_r | rest]`` is the linear predictor and ``e_r`` is
+orthogonal to every other pixel, so the least-squares / pseudo-likelihood estimate
+(Kashyap–Chellappa) ``â = (Σ Q Q^T)^{-1} Σ Q Y_r`` with ``Q_r = [Y_{r⊕s} + Y_{r⊖s}]_s`` is
+consistent. The spectral density is ``S(ω) = σ² / (1 − 2 Σ_s a_s cos(ω·s))``; the model is
+valid iff the denominator is positive at every frequency, and synthesis on a torus is
+``Y = IFFT(sqrt(S) · FFT(white noise))``.
+
+Why no 3D (multispectral) variant: a multispectral GMRF needs a Hermitian positive-definite
+matrix precision ``P(ω) = Σ^{-1}(I − Σ_s A_s e^{iω·s})`` at every frequency, which ties the
+coefficients of different planes together (``A_{s,ij}/σ_i² = A_{−s,ji}/σ_j²``). The per-plane
+LS estimate does not satisfy these constraints, so its fitted "3D GMRF" is in general not a
+random field at all; a constrained estimator is outside this module. The KL-decorrelated 2D
+variant is valid by construction (independent planes, each checked on its own), and is the
+only one offered: ``spectral="3d"`` raises.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any, ClassVar
+
+import torch
+from torch import nn
+
+from ..support import Support, in_half
+from .base import (
+    FactorParams,
+    UnstableModelError,
+    check_images,
+    check_size,
+    register,
+    shrink_to_valid,
+)
+from .spectral import kl_basis, kl_inverse
+
+__all__ = [
+    "GMRFEstimator",
+    "GMRFParams",
+    "GMRFSynthesizer",
+    "gmrf_denominator",
+    "gmrf_fit",
+    "gmrf_synthesize",
+]
+
+DEFAULT_TOL = 1e-4
+CHECK_GRID = (128, 128)
+
+
+def _check_support(support: Support) -> None:
+    if support.num_terms == 0:
+        raise ValueError("a GMRF support needs at least one term")
+    cross = [k for k in support.offsets if k[0] != k[1]]
+    if cross:
+        raise ValueError(f"the GMRF is fitted per decorrelated plane: the support must be diagonal, "
+                         f"got cross pairs {cross[:3]} (use support.diagonal())")
+    bad = [(i, j, s) for i, j, s in support.terms if not in_half(s)]
+    if bad:
+        raise ValueError(f"a GMRF support lists the symmetric half (s1 > 0, or s1 == 0 and s2 > 0), "
+                         f"each s standing for ±s; offending terms {bad[:4]}")
+
+
+def _plane_terms(support: Support) -> list[list[int]]:
+    """Per plane, the indices of its terms in ``support.terms``."""
+    return [[k for k, (i, _, _) in enumerate(support.terms) if i == p] for p in range(support.planes)]
+
+
+def gmrf_denominator(coef: torch.Tensor, support: Support, size, real_half: bool = True) -> torch.Tensor:
+    """``1 − 2 Σ_s a_s cos(ω·s)`` per plane on the frequency grid of ``size``, float64.
+
+    Shape:
+        coef ``(B, T)`` → ``(B, C, H, W // 2 + 1)`` (``real_half``) or ``(B, C, H, W)``.
+    """
+    H, W = check_size(size)
+    dev = coef.device
+    w1 = 2 * math.pi * torch.arange(H, dtype=torch.float64, device=dev) / H
+    w2 = 2 * math.pi * torch.arange(W // 2 + 1 if real_half else W, dtype=torch.float64, device=dev) / W
+    terms = support.terms
+    s = torch.tensor([t[2] for t in terms], dtype=torch.float64, device=dev)
+    cos = torch.cos(s[:, 0, None, None] * w1[:, None] + s[:, 1, None, None] * w2[None, :])  # (T, H, Wr)
+    onehot = torch.zeros(len(terms), support.planes, dtype=torch.float64, device=dev)
+    onehot[torch.arange(len(terms)), torch.tensor([t[0] for t in terms])] = 1.0
+    phi = torch.einsum("bt,tc,thw->bchw", coef.to(torch.float64), onehot, cos)
+    return 1.0 - 2.0 * phi
+
+
+def _check_texture(G: torch.Tensor, n: int, mean: torch.Tensor, basis: torch.Tensor) -> None:
+    """Raise ValueError for a constant plane (variance 0 up to rounding): nothing to model.
+
+    The KL-plane variances are ``G[..., 0, 0] / n``; the colour-plane variances follow as
+    ``var_i = Σ_k U_ik² var_k``.
+    """
+    var = torch.einsum("bik,bk->bi", basis.to(torch.float64) ** 2, G[:, :, 0, 0] / n)
+    m = mean.to(torch.float64)
+    flat = var <= 1e-10 * (m * m + var)
+    if flat.any():
+        b, c = flat.nonzero()[0].tolist()
+        raise ValueError(f"image {b} plane {c} is constant (variance {float(var[b, c]):.3g}): "
+                         "a random-field model needs texture")
+
+
+@dataclasses.dataclass(frozen=True)
+class GMRFParams(FactorParams):
+    """Fitted GMRF parameters, batched over images.
+
+    Attributes
+    ----------
+    coef : Tensor ``(B, T)``
+        Coefficients ``a_s`` of each (decorrelated) plane, ``support.terms`` order; the
+        offset ``s`` of a term stands for the pair ``±s``.
+    sigma2 : Tensor ``(B, C)``
+        Conditional variance ``σ²`` of each plane.
+    mean : Tensor ``(B, C)``
+        Per-plane colour mean, added back after synthesis.
+    support : Support
+        Diagonal, symmetric-half support.
+    basis : Tensor ``(B, C, C)`` or None
+        KL basis (``Y = basis @ Z + mean``).
+    shrink : Tensor ``(B,)`` or None
+        Factor the coefficients were multiplied by to make the model valid.
+    spectral : str
+        ``"pca2d"``.
+
+    Examples
+    --------
+    >>> p = GMRFEstimator(Support.nearest(1, planes=1, cross=False))(torch.rand(1, 1, 16, 16))
+    >>> list(p.to_dict()["coef"])
+    [(0, 0, (0, 1))]
+    """
+
+    model: ClassVar[str] = "gmrf"
+    coef: torch.Tensor
+    sigma2: torch.Tensor
+    mean: torch.Tensor
+    support: Support
+    basis: torch.Tensor | None = None
+    shrink: torch.Tensor | None = None
+    spectral: str = "pca2d"
+
+    def __post_init__(self):
+        _check_support(self.support)
+        if self.coef.dim() != 2 or self.coef.shape[1] != self.support.num_terms:
+            raise ValueError(f"coef must be (B, {self.support.num_terms}), got {tuple(self.coef.shape)}")
+        B, C = self.coef.shape[0], self.support.planes
+        for name in ("sigma2", "mean"):
+            t = getattr(self, name)
+            if tuple(t.shape) != (B, C):
+                raise ValueError(f"{name} must be ({B}, {C}), got {tuple(t.shape)}")
+        if not torch.isfinite(self.coef).all():
+            raise ValueError("coef contains NaN/Inf")
+        if (self.sigma2 <= 0).any() or not torch.isfinite(self.sigma2).all():
+            raise ValueError("sigma2 must be positive and finite")
+        if self.basis is not None and tuple(self.basis.shape) != (B, C, C):
+            raise ValueError(f"basis must be ({B}, {C}, {C}), got {tuple(self.basis.shape)}")
+        if self.spectral != "pca2d":
+            raise ValueError(f"GMRF params support spectral='pca2d' only, got {self.spectral!r}")
+
+    @property
+    def channels(self) -> int:
+        return self.support.planes
+
+    def to_dict(self, b: int = 0) -> dict[str, Any]:
+        """Plain floats of image ``b``: ``coef`` keyed ``(i, j, (s1, s2))``, ``sigma2``, ``mean``."""
+        c = self.coef[b].tolist()
+        out = {"coef": {(i, j, s): c[k] for k, (i, j, s) in enumerate(self.support.terms)},
+               "sigma2": self.sigma2[b].tolist(), "mean": self.mean[b].tolist(), "spectral": self.spectral}
+        if self.basis is not None:
+            out["basis"] = self.basis[b].tolist()
+        if self.shrink is not None:
+            out["shrink"] = float(self.shrink[b])
+        return out
+
+    def denominator(self, size) -> torch.Tensor:
+        """``1 − 2 Σ_s a_s cos(ω·s)`` on the rfft half grid of ``size``: ``(B, C, H, W//2+1)``."""
+        return gmrf_denominator(self.coef, self.support, size)
+
+    def stability(self, size=None) -> dict[str, torch.Tensor]:
+        """``min_denominator`` (also as ``min_abs_det``) and ``cond`` = max/min denominator.
+
+        The denominator over ``σ²`` is the eigenvalue spectrum of the circulant precision
+        matrix, so ``cond`` is its condition number. Valid iff ``min_denominator > 0``.
+        Default grid: 128×128. Each ``(B,)`` float64.
+        """
+        den = self.denominator(size or CHECK_GRID).flatten(1)
+        mn = den.amin(1)
+        cond = torch.where(mn > 0, den.amax(1) / mn.clamp_min(1e-300), torch.full_like(mn, math.inf))
+        return {"min_denominator": mn, "min_abs_det": mn, "cond": cond}
+
+    def spectral_density(self, size) -> torch.Tensor:
+        """``S(ω) = σ² / denominator`` of the decorrelated planes, ``(B, C, H, W//2+1)`` float64."""
+        return self.sigma2.to(torch.float64)[..., None, None] / self.denominator(size)
+
+
+# ---------------------------------------------------------------------------- estimation
+def _gram(x: torch.Tensor, support: Support, mean: torch.Tensor | None = None, basis: torch.Tensor | None = None,
+          block: int = 64) -> tuple[torch.Tensor, list[tuple[int, int]], int]:
+    """Per plane Gram matrix of ``[Y_r, Q_r(s) for s]`` over the pixels with ``r ± s`` inside.
+
+    ``Y = basis^T (x − mean)`` (KL planes) or ``x − mean`` (or ``x``), formed in float64
+    block by block of rows so the shifted sums stay in cache.
+
+    Returns ``(B, C, 1 + k, 1 + k)`` float64 (sums, not means), the k spatial offsets and the
+    number of pixels used.
+    """
+    B, C, H, W = x.shape
+    offs = support.spatial_offsets()
+    R1 = max(abs(s1) for s1, _ in offs)
+    R2 = max(abs(s2) for _, s2 in offs)
+    h, w = H - 2 * R1, W - 2 * R2
+    if h < 1 or w < 1:
+        raise ValueError(f"image {H}x{W} is too small for the support (radius {support.radius})")
+    k = 1 + len(offs)
+    G = torch.zeros(B * C, k, k, dtype=torch.float64, device=x.device)
+    mu = None if mean is None else mean.to(torch.float64)[..., None, None]
+    Ut = None if basis is None else basis.to(torch.float64).transpose(1, 2)
+    for r0 in range(R1, H - R1, block):
+        r1 = min(H - R1, r0 + block)
+        nb = r1 - r0
+        y = x[:, :, r0 - R1:r1 + R1].to(torch.float64)
+        if mu is not None:
+            y = y - mu
+        if Ut is not None:
+            y = torch.einsum("bdc,bchw->bdhw", Ut, y)
+        D = y.new_empty(B, C, k, nb, w)
+        D[:, :, 0] = y[:, :, R1:R1 + nb, R2:W - R2]
+        for q, (s1, s2) in enumerate(offs):
+            torch.add(y[:, :, R1 + s1:R1 + s1 + nb, R2 + s2:W - R2 + s2],
+                      y[:, :, R1 - s1:R1 - s1 + nb, R2 - s2:W - R2 - s2], out=D[:, :, 1 + q])
+        Df = D.reshape(B * C, k, nb * w)
+        G.baddbmm_(Df, Df.transpose(1, 2))
+    return G.reshape(B, C, k, k), offs, h * w
+
+
+def gmrf_fit(z: torch.Tensor, support: Support) -> dict[str, Any]:
+    """Least-squares / pseudo-likelihood GMRF estimate of zero-mean, decorrelated planes.
+
+    Only pixels whose whole symmetric neighbourhood lies inside the image are used (no torus).
+    Functional core of :class:`GMRFEstimator`.
+
+    Shape:
+        z ``(B, C, H, W)``; returns ``coef (B, T)``, ``sigma2 (B, C)`` float64, the Gram
+        matrices and the pixel count (to re-evaluate ``σ²`` for other coefficients).
+    """
+    _check_support(support)
+    G, offs, n = _gram(z, support)
+    return _fit_from_gram(G, offs, n, support)
+
+
+def _fit_from_gram(G: torch.Tensor, offs, n: int, support: Support) -> dict[str, Any]:
+    B = G.shape[0]
+    pos = {s: 1 + k for k, s in enumerate(offs)}
+    coef = G.new_zeros(B, support.num_terms)
+    for i, idx in enumerate(_plane_terms(support)):
+        if not idx:
+            continue
+        cols = torch.tensor([pos[support.terms[k][2]] for k in idx], device=G.device)
+        A = G[:, i].index_select(1, cols).index_select(2, cols)
+        rhs = G[:, i, cols, 0]
+        sol = torch.linalg.solve(A, rhs.unsqueeze(-1)).squeeze(-1)
+        if not torch.isfinite(sol).all():
+            raise ValueError(f"non-finite GMRF estimate for plane {i}: ill-conditioned normal equations")
+        coef[:, idx] = sol
+    return {"coef": coef, "sigma2": _residual_variance(coef, support, G, offs, n), "gram": G, "n": n}
+
+
+def _residual_variance(coef: torch.Tensor, support: Support, G: torch.Tensor, offs, n: int) -> torch.Tensor:
+    """``mean_r (Y_r − aᵀQ_r)²`` per plane from the Gram matrices, ``(B, C)``."""
+    B, C = G.shape[:2]
+    pos = {s: 1 + k for k, s in enumerate(offs)}
+    full = G.new_zeros(B, C, G.shape[-1])
+    full[:, :, 0] = 1.0
+    for k, (i, _, s) in enumerate(support.terms):
+        full[:, i, pos[s]] = -coef[:, k]
+    return torch.einsum("bci,bcij,bcj->bc", full, G, full) / n
+
+
+class GMRFEstimator(nn.Module):
+    """Estimate GMRF parameters (least squares / pseudo-likelihood) from an image batch.
+
+    Parameters
+    ----------
+    support : Support, optional
+        Symmetric-half support; only its diagonal ``(i, i)`` pairs are used (they must be
+        all it has). Default ``Support.nearest(3, planes=C, cross=False, kind="half")``:
+        offsets ``(0, 1), (1, 0), (1, 1)``, each standing for ``±s`` (the paper's "3 neighbours").
+    spectral : {"pca2d"}
+        KL-decorrelate the planes and fit one 2D GMRF per plane (module docstring: why no 3D).
+    stabilize : bool
+        If the fit is invalid (min denominator ``< tol`` on a 128×128 grid, finer for
+        supports of radius > 2), shrink the
+        coefficients just enough (to ``10·tol``) instead of raising.
+    tol : float
+        Validity tolerance on ``min_ω (1 − 2 Σ a_s cos ω·s)``.
+
+    Shape:
+        ``forward(x)``: ``x (B, C, H, W)`` → :class:`GMRFParams` batched over B, in x's dtype.
+
+    Examples
+    --------
+    >>> p = GMRFEstimator(stabilize=True)(torch.rand(2, 3, 32, 32))
+    >>> p.coef.shape, p.sigma2.shape
+    (torch.Size([2, 9]), torch.Size([2, 3]))
+    """
+
+    def __init__(self, support: Support | None = None, spectral: str = "pca2d", stabilize: bool = False,
+                 tol: float = DEFAULT_TOL):
+        super().__init__()
+        if spectral != "pca2d":
+            raise ValueError(f"GMRF supports spectral='pca2d' only (a per-plane LS fit of a 3D GMRF is "
+                             f"not a valid random field; see torchbtf.models.gmrf), got {spectral!r}")
+        if support is not None:
+            if not isinstance(support, Support):
+                raise TypeError(f"support must be a Support, got {type(support).__name__}")
+            _check_support(support)
+        self.support, self.spectral, self.stabilize, self.tol = support, spectral, stabilize, float(tol)
+
+    def _support_for(self, C: int) -> Support:
+        sup = self.support or Support.nearest(3, planes=C, cross=False, kind="half")
+        if sup.planes != C:
+            raise ValueError(f"support is for {sup.planes} planes but the images have {C} channels")
+        return sup
+
+    def forward(self, x: torch.Tensor) -> GMRFParams:
+        support = self._support_for(x.shape[-3] if x.dim() >= 3 else 0)
+        x = check_images(x, min_size=2 * support.radius + 2)
+        mean, basis = kl_basis(x)
+        G, offs, n = _gram(x, support, mean, basis)
+        _check_texture(G, n, mean, basis)
+        fit = _fit_from_gram(G, offs, n, support)
+        coef, sigma2 = fit["coef"], fit["sigma2"]
+        if (sigma2 <= 0).any():
+            raise ValueError("a decorrelated plane is perfectly predicted by its neighbours (σ² = 0): "
+                             "degenerate image (e.g. a rank-deficient colour distribution)")
+        shrink = torch.ones(coef.shape[0], dtype=torch.float64, device=coef.device)
+
+        # The denominator is affine in the shrink factor: 1 − c·φ(ω), φ = 1 − denominator(a).
+        # The grid is refined with the support radius (φ's curvature grows like |s|²) so that no
+        # output grid finds a minimum below the synthesizer's tolerance between its points.
+        n = max(CHECK_GRID[0], 64 * support.radius)
+        phi = 1.0 - gmrf_denominator(coef, support, (n, n)).flatten(1)
+
+        def measure(c: float, b=slice(None)) -> torch.Tensor:
+            return (1.0 - c * phi[b]).amin(1)
+
+        m1 = measure(1.0)
+        bad = m1 < self.tol
+        if bad.any():
+            if not self.stabilize:
+                b = int(bad.nonzero()[0])
+                raise UnstableModelError(
+                    f"fitted GMRF of image {b} is invalid: min_ω (1 − 2 Σ a_s cos ω·s) = {float(m1[b]):.3g} "
+                    f"< tolerance {self.tol:g}; pass stabilize=True to shrink the coefficients")
+            for b in bad.nonzero().flatten().tolist():
+                shrink[b] = shrink_to_valid(lambda c, b=b: measure(c, slice(b, b + 1)), 10 * self.tol, steps=30)
+            coef = coef * shrink[:, None]
+            # σ² must be the residual variance of the shrunk coefficients.
+            G, offs = fit["gram"], support.spatial_offsets()
+            sigma2 = _residual_variance(coef, support, G, offs, fit["n"])
+        dt = x.dtype
+        return GMRFParams(coef=coef.to(dt), sigma2=sigma2.to(dt), mean=mean.to(dt), support=support,
+                          basis=basis.to(dt), shrink=shrink.to(dt), spectral=self.spectral)
+
+    def extra_repr(self) -> str:
+        return f"spectral={self.spectral!r}, stabilize={self.stabilize}, tol={self.tol:g}, support={self.support!r}"
+
+
+# ---------------------------------------------------------------------------- synthesis
+def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None = None,
+                    tol: float = DEFAULT_TOL / 10, noise: torch.Tensor | None = None) -> torch.Tensor:
+    """Draw one GMRF field per batch entry on the ``H × W`` torus by FFT (functional core).
+
+    ``Y = IFFT(sqrt(S) · FFT(ε)) `` per decorrelated plane, then the KL back-transform.
+
+    Shape:
+        returns ``(B, C, H, W)`` in ``params.dtype``; ``noise`` (optional) is the white unit
+        noise ``ε`` of that shape, drawn from ``generator`` when not given.
+
+    Raises
+    ------
+    UnstableModelError
+        if the denominator is below ``tol`` at a frequency of the ``H × W`` grid.
+    """
+    H, W = check_size(size)
+    B, C = params.sigma2.shape
+    dt, dev = params.dtype, params.device
+    den = gmrf_denominator(params.coef, params.support, (H, W))
+    mn = den.flatten(1).amin(1)
+    if (mn < tol).any():
+        b = int((mn < tol).nonzero()[0])
+        raise UnstableModelError(
+            f"GMRF params of batch entry {b} are invalid at size {H}x{W}: min_ω (1 − 2 Σ a_s cos ω·s) = "
+            f"{float(mn[b]):.3g} < tolerance {tol:g}")
+    filt = (params.sigma2.to(torch.float64)[..., None, None] / den).sqrt().to(dt)
+    if noise is None:
+        noise = torch.randn(B, C, H, W, generator=generator, dtype=dt, device=dev)
+    elif tuple(noise.shape) != (B, C, H, W):
+        raise ValueError(f"noise must be ({B}, {C}, {H}, {W}), got {tuple(noise.shape)}")
+    z = torch.fft.irfft2(torch.fft.rfft2(noise.to(dt)) * filt, s=(H, W))
+    if params.basis is not None:
+        return kl_inverse(z, params.mean, params.basis)
+    return z + params.mean.to(dt)[..., None, None]
+
+
+class GMRFSynthesizer(nn.Module):
+    """Synthesize GMRF fields of any size by FFT on the torus.
+
+    Parameters
+    ----------
+    tol : float
+        Validity tolerance on the spectral denominator at the output grid's frequencies.
+
+    Shape:
+        ``forward(params, size=(H, W), generator=None)`` → ``(B, C, H, W)`` in params' dtype.
+
+    Examples
+    --------
+    >>> p = GMRFEstimator(stabilize=True)(torch.rand(1, 3, 32, 32))
+    >>> GMRFSynthesizer()(p, (64, 48), generator=torch.Generator().manual_seed(0)).shape
+    torch.Size([1, 3, 64, 48])
+    """
+
+    def __init__(self, tol: float = DEFAULT_TOL / 10):
+        super().__init__()
+        self.tol = float(tol)
+
+    def forward(self, params: GMRFParams, size=(256, 256), generator: torch.Generator | None = None,
+                noise: torch.Tensor | None = None) -> torch.Tensor:
+        if not isinstance(params, GMRFParams):
+            raise TypeError(f"expected GMRFParams, got {type(params).__name__}")
+        return gmrf_synthesize(params, size, generator, self.tol, noise)
+
+    def extra_repr(self) -> str:
+        return f"tol={self.tol:g}"
+
+
+register("gmrf", GMRFEstimator, GMRFSynthesizer, GMRFParams)
