@@ -38,6 +38,8 @@ def build(script: Path = SCRIPT) -> nbformat.NotebookNode:
         else:
             lines.append(line)
     flush()
+    for i, cell in enumerate(cells):
+        cell.id = f"cell-{i:02d}"  # stable ids: regenerating gives the same file
     nb = nbformat.v4.new_notebook(cells=cells)
     nb.metadata["kernelspec"] = {"name": "python3", "display_name": "Python 3", "language": "python"}
     nbformat.validate(nb)

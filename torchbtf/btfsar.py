@@ -142,6 +142,19 @@ class BTFSAR:
         if self.params is None:
             raise RuntimeError("the model is not fitted: call fit(btf) or BTFSAR.load(path)")
 
+    @property
+    def device(self) -> torch.device:
+        """Device of the parameters (CPU until moved with :meth:`to`)."""
+        self._check_fitted()
+        return self.params.levels[0].device
+
+    def to(self, device) -> "BTFSAR":
+        """Move the parameters (and cached state) to ``device``; returns ``self``."""
+        self._check_fitted()
+        self.params = self.params.to(device)
+        self._multiscale = None  # filters are cached per device: rebuild lazily
+        return self
+
     def reset_counters(self) -> None:
         """Clear the record of what was synthesized (see :attr:`counters`)."""
         self.counters: dict[str, Any] = {"clusters_synthesized": set(), "calls": 0}

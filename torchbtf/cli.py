@@ -99,7 +99,9 @@ def _cmd_info(a) -> int:
 def _cmd_render(a) -> int:
     from .render import render_scene_file
 
-    log = render_scene_file(a.scene, a.output, frames=a.frames, progress=not a.quiet)
+    log = render_scene_file(a.scene, a.output, frames=a.frames, progress=not a.quiet,
+                            orbit_light=not a.orbit_camera, degrees=a.degrees, depth_path=a.depth,
+                            backend=a.backend, log_path=a.log)
     print(log)
     return 0
 
@@ -230,7 +232,13 @@ def build_parser() -> argparse.ArgumentParser:
     r = sub.add_parser("render", help="render a scene file (JSON)")
     r.add_argument("scene")
     r.add_argument("-o", "--output", required=True)
-    r.add_argument("--frames", type=int, default=None, help="batch render N frames (scene's animation)")
+    r.add_argument("--frames", type=int, default=None,
+                   help="batch render N frames with the light circling the object (out_0000.png, ...)")
+    r.add_argument("--orbit-camera", action="store_true", help="with --frames: circle the camera instead of the light")
+    r.add_argument("--degrees", type=float, default=360.0, help="with --frames: total orbit angle")
+    r.add_argument("--depth", default=None, help="also write the depth map (EXR or 16-bit PNG)")
+    r.add_argument("--log", default=None, help="write the render log as JSON")
+    r.add_argument("--backend", choices=["osmesa", "egl"], default=None, help="GL backend (default: automatic)")
     r.add_argument("--quiet", action="store_true")
     r.set_defaults(func=_cmd_render)
 

@@ -75,6 +75,22 @@ def pyr_down(x: torch.Tensor) -> torch.Tensor:
     return _filter_axis(_filter_axis(x, k, -2, 2), k, -1, 2)
 
 
+def _up_axis_even(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Polyphase ``↑2`` along ``dim`` to twice the length (circular), without zero insertion.
+
+    With ``2·w = [1, 4, 6, 4, 1] / 8``: even outputs ``(x[k-1] + 6 x[k] + x[k+1]) / 8``, odd
+    outputs ``(x[k] + x[k+1]) / 2``. Equal to zero insertion + filtering when the length is even.
+    """
+    xp = torch.roll(x, -1, dims=dim)
+    xm = torch.roll(x, 1, dims=dim)
+    even = (xm + xp).mul_(0.125).add_(x, alpha=0.75)
+    odd = (x + xp).mul_(0.5)
+    out = torch.stack([even, odd], dim=dim if dim >= 0 else x.dim() + dim + 1)
+    shape = list(x.shape)
+    shape[dim] *= 2
+    return out.reshape(shape)
+
+
 def pyr_up(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """Zero-insert to ``size`` (samples at even positions) and interpolate with ``2·w`` per axis.
 
@@ -87,6 +103,8 @@ def pyr_up(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     H, W = int(size[0]), int(size[1])
     if (math.ceil(H / 2), math.ceil(W / 2)) != tuple(x.shape[-2:]):
         raise ValueError(f"cannot expand {tuple(x.shape[-2:])} to {(H, W)}: need ceil(size / 2) == input size")
+    if H % 2 == 0 and W % 2 == 0:
+        return _up_axis_even(_up_axis_even(x, -2), -1)
     B, C = x.shape[:2]
     k = 2.0 * binomial_kernel(x.dtype, x.device)
     up = x.new_zeros(B, C, H, x.shape[-1])

@@ -140,7 +140,7 @@ class _SARSource(_ParamsSource):
         if key not in self._kernels:
             H, W = size
             F = self.synthesizer.filter(self.entries[b], size)[0]  # (C, C, H, Wr) or diagonal (C, H, Wr)
-            sc = torch.full((W // 2 + 1,), math.sqrt(H * W / 2.2), dtype=torch.float64)
+            sc = torch.full((W // 2 + 1,), math.sqrt(H * W / 2), dtype=torch.float64)
             sc[0] *= math.sqrt(2)
             if W % 2 == 0:
                 sc[-1] *= math.sqrt(2)

@@ -285,32 +285,38 @@ def sar_transfer(coef: torch.Tensor, support: Support, size: tuple[int, int], ro
     e1 = _phases(H, R, torch.complex128, coef.device, rows)  # (n, h)
     e2 = _phases(W, R, torch.complex128, coef.device, real_half=True)  # (n, w)
     # Separable: A[t1, t2] = Σ_u e1[u, t1] Σ_v K[u, v] e2[v, t2], two small batched matmuls.
-    P = K.to(torch.complex128).reshape(B * C * C, n, n) @ e2  # (BCC, n, w)
-    A = (e1.transpose(0, 1) @ P).reshape(B, C, C, e1.shape[1], e2.shape[1])
-    A = -A
-    A.diagonal(dim1=1, dim2=2).add_(1)
-    return A
+    P = (-K).to(torch.complex128).reshape(B * C * C, n, n) @ e2  # (BCC, n, w), negated: Λ = I - A
+    lam = (e1.transpose(0, 1) @ P).reshape(B, C, C, e1.shape[1], e2.shape[1])
+    lam.diagonal(dim1=1, dim2=2).add_(1)
+    return lam
 
 
-def _inverse(lam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def _inverse(lam: torch.Tensor, scale: torch.Tensor | None = None, out: torch.Tensor | None = None
+             ) -> tuple[torch.Tensor, torch.Tensor]:
     """Inverse and determinant of ``(B, C, C, ...)`` matrices; closed forms for C ≤ 3.
 
-    The entries are made contiguous first: elementwise products of strided slices of a complex
-    tensor are several times slower than of contiguous ones.
+    With ``scale (B, C)`` the columns are scaled: ``inv[:, i, j] * scale[:, j]`` (the filter
+    ``Λ^{-1} Σ^{1/2}``); with ``out`` each entry is written there directly (cast to its dtype),
+    so no stacked float64 copy is made. Returns ``(inverse or out, det)``.
     """
     C = lam.shape[1]
+    extra = lam.dim() - 3
     if C > 3:
         perm = lam.movedim(1, -1).movedim(1, -1)  # (B, ..., C, C)
         det = torch.linalg.det(perm)
-        inv = torch.linalg.inv(perm)
-        return inv.movedim(-1, 1).movedim(-1, 1), det
-    m = [[lam[:, i, j].contiguous() for j in range(C)] for i in range(C)]
+        inv = torch.linalg.inv(perm).movedim(-1, 1).movedim(-1, 1)
+        if scale is not None:
+            inv = inv * scale.view(*scale.shape[:1], 1, C, *([1] * extra))
+        if out is not None:
+            out.copy_(inv)
+            return out, det
+        return inv, det
+    m = [[lam[:, i, j] for j in range(C)] for i in range(C)]
     if C == 1:
         det = m[0][0]
-        return (1 / det)[:, None, None], det
-    if C == 2:
+        adj = [[torch.ones_like(det)]]
+    elif C == 2:
         det = m[0][0] * m[1][1] - m[0][1] * m[1][0]
-        r = 1 / det
         adj = [[m[1][1], -m[0][1]], [-m[1][0], m[0][0]]]
     else:
         def cof(a, b, c, d):
@@ -320,13 +326,18 @@ def _inverse(lam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         c01 = cof((1, 2), (2, 0), (1, 0), (2, 2))
         c02 = cof((1, 0), (2, 1), (1, 1), (2, 0))
         det = m[0][0] * c00 + m[0][1] * c01 + m[0][2] * c02
-        r = 1 / det
         # adj[i][j] = cofactor[j][i]
         adj = [[c00, cof((0, 2), (2, 1), (0, 1), (2, 2)), cof((0, 1), (1, 2), (0, 2), (1, 1))],
                [c01, cof((0, 0), (2, 2), (0, 2), (2, 0)), cof((0, 2), (1, 0), (0, 0), (1, 2))],
                [c02, cof((0, 1), (2, 0), (0, 0), (2, 1)), cof((0, 0), (1, 1), (0, 1), (1, 0))]]
-    inv = torch.stack([torch.stack([a * r for a in row], 1) for row in adj], 1)
-    return inv, det
+    r = 1 / det
+    cols = [r if scale is None else r * scale[:, j].view(-1, *([1] * extra)) for j in range(C)]
+    if out is None:
+        out = torch.empty_like(lam)
+    for i in range(C):
+        for j in range(C):
+            out[:, i, j].copy_(adj[i][j] * cols[j])
+    return out, det
 
 
 def _det(lam: torch.Tensor) -> torch.Tensor:
@@ -377,9 +388,8 @@ def sar_filter(params: SARParams, size: tuple[int, int], dtype: torch.dtype = to
             det_abs = d.abs().prod(1)
             F[:, :, rows] = (sq[:, :, None, None] / d).to(dtype)
         else:
-            inv, det = _inverse(lam)
+            _, det = _inverse(lam, sq, F[:, :, :, rows])
             det_abs = det.abs()
-            F[:, :, :, rows] = (inv * sq[:, None, :, None, None]).to(dtype)
         min_det = torch.minimum(min_det, det_abs.flatten(1).amin(1))
     bad = min_det < tol
     if bad.any():

@@ -535,6 +535,9 @@ class RenderLog:
                 )
         return "\n".join(lines)
 
+    def __str__(self) -> str:
+        return self.summary()
+
     def write_json(self, path: str | os.PathLike) -> Path:
         path = Path(path)
         with atomic_path(path) as tmp:
