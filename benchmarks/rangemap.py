@@ -86,8 +86,8 @@ def main() -> None:
         ("trimmed", {"trim": (0.1, 0.1)}),
         ("trimmed (default trim 0.1/0.4)", {}),
         ("irls, 2 rounds", {"iterations": 2}),
-        ("irls, 4 rounds", {"iterations": 4}),
-        ("irls, 6 rounds (default)", {}),
+        ("irls, 4 rounds (default)", {}),
+        ("irls, 6 rounds", {"iterations": 6}),
         ("irls, 10 rounds", {"iterations": 10}),
         ("irls, trim 0.1/0.1", {"trim": (0.1, 0.1)}),
     ]

@@ -48,7 +48,11 @@ def main(argv=None) -> int:
         t_ls = median_time(lambda: est(x800), args.repeats)
         params = est(x800)
         x256 = training_image(256, dtype)
-        ml_est = SAREstimator(Support.hierarchical(1, planes=3, instantaneous=False), method="ml")
+        # ML needs a non-causal support (on a half support LS is already the exact ML): the
+        # identifiable two-sided one of the tests, (0, ±1), (1, 0) per plane, (0, 1), (1, 0) across.
+        ml_sup = Support({(i, j): [(0, 1), (1, 0), (0, -1)] if i == j else [(0, 1), (1, 0)]
+                          for i in range(3) for j in range(3)}, 3)
+        ml_est = SAREstimator(ml_sup, method="ml", stabilize=True)
         t_ml = median_time(lambda: ml_est(x256), max(3, args.repeats // 3), warmup=0)
         ml_info = ml_est(x256).info
         g = torch.Generator().manual_seed(0)

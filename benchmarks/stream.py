@@ -19,14 +19,14 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import machine, table  # noqa: E402
+from _util import machine, table
 
-from torchbtf import Support  # noqa: E402
-from torchbtf.data.stream import TextureStream  # noqa: E402
-from torchbtf.models.car import CAREstimator  # noqa: E402
-from torchbtf.models.gmrf import GMRFEstimator  # noqa: E402
-from torchbtf.models.sar import SAREstimator  # noqa: E402
-from torchbtf.textures import builtin_texture  # noqa: E402
+from torchbtf import Support
+from torchbtf.data.stream import TextureStream
+from torchbtf.models.car import CAREstimator
+from torchbtf.models.gmrf import GMRFEstimator
+from torchbtf.models.sar import SAREstimator
+from torchbtf.textures import builtin_texture
 
 TARGET = {"sar": 500.0}
 
@@ -75,7 +75,7 @@ def main(argv=None) -> int:
         for i in range(8 * args.entries):  # warm the filter cache (every entry drawn)
             ds.sample(i)
         n = args.samples if name != "car" else max(20, args.samples // 20)  # the recursion is slower
-        r, r_cpu = rate(lambda i: ds.sample(10_000 + i), n)
+        r, r_cpu = rate(lambda i, ds=ds: ds.sample(10_000 + i), n)
         target = TARGET.get(name)
         rows.append([f"{name} ({args.entries} entries)", f"{r:.0f}", f"{r_cpu:.0f}", f"{r_cpu / base_cpu:.2f}",
                      "-" if target is None else f"{'met' if r_cpu >= target else 'MISSED'} (≥ {target:.0f}/CPU-s)"])

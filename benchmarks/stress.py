@@ -18,19 +18,25 @@ import math
 import resource
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import machine, table  # noqa: E402
+from _util import machine, table
 
-from torchbtf import SARParams, SARSynthesizer, Support, UnstableModelError, collapse, laplacian_pyramid  # noqa: E402
-from torchbtf.models.car import CAREstimator, CARParams, CARSynthesizer  # noqa: E402
-from torchbtf.models.gmrf import GMRFEstimator, GMRFParams, GMRFSynthesizer  # noqa: E402
-from torchbtf.models.sar import SAREstimator  # noqa: E402
-from torchbtf.textures import builtin_texture  # noqa: E402
+from torchbtf import (
+    SARParams,
+    SARSynthesizer,
+    Support,
+    collapse,
+    laplacian_pyramid,
+)
+from torchbtf.models.car import CAREstimator, CARParams, CARSynthesizer
+from torchbtf.models.gmrf import GMRFEstimator, GMRFParams, GMRFSynthesizer
+from torchbtf.models.sar import SAREstimator
+from torchbtf.textures import builtin_texture
 
 CLEAR = (ValueError, MemoryError)  # UnstableModelError is a ValueError
 
@@ -65,7 +71,8 @@ def images(size: int = 32) -> dict[str, torch.Tensor]:
         "huge range x1e30 f64": wood * 1e30,
         "huge range x1e30 f32": (wood * 1e30).float(),
         "plane variance 1e-8": torch.cat([wood[:, :2], 0.5 + 1e-4 * (noise[:, 2:] - 0.5) * math.sqrt(12)], 1),
-        "saturated 8-bit": (wood * 3).clamp(0, 1).mul(255).round().div(255).float(),
+        "saturated 8-bit (10% of R at 255)": (wood * 1.2).clamp(0, 1).mul(255).round().div(255).float(),
+        "saturated 8-bit (R 100%, G 31%)": (wood * 2).clamp(0, 1).mul(255).round().div(255).float(),
         "one plane saturated": torch.cat([wood[:, :2], torch.ones_like(wood[:, :1])], 1).float(),
         "collinear planes": wood[:, :1].expand(-1, 3, -1, -1).contiguous(),
         "8x8 input": wood[..., :8, :8],
@@ -124,7 +131,7 @@ def one_plane(model: str, coef: list[float], offsets) -> object:
 def near_unstable_cases() -> list[tuple[str, str, object]]:
     """One-plane models at distance eps from the stability boundary (min |det| ≈ eps)."""
     out = []
-    for eps in (1e-3, 1e-6, 1e-9, 0.0):
+    for eps in (1e-3, 1e-6, 1e-9, 1e-12, 0.0):
         out.append((f"near-unstable eps={eps:g}", "sar", lambda e=eps: one_plane("sar", [1 - e], [(0, 1)])))
         out.append((f"near-unstable eps={eps:g}", "car", lambda e=eps: one_plane("car", [1 - e], [(0, -1)])))
         out.append((f"near-unstable eps={eps:g}", "gmrf", lambda e=eps: one_plane("gmrf", [0.5 - e / 2], [(0, 1)])))
@@ -190,7 +197,7 @@ def pyramid_rows() -> list[list]:
                              ("pyramid NaN pixel", torch.full((1, 1, 8, 8), math.nan), 2)]:
         def run(x=x, levels=levels):
             y = collapse(laplacian_pyramid(x, levels))
-            err = float(((y - x).abs().max() / x.abs().max()))
+            err = float((y - x).abs().max() / x.abs().max())
             fin = bool(torch.isfinite(y).all())
             return f"{'ok' if fin and err < 1e-5 else 'BAD'} rel err {err:.2e} finite={fin}"
         msg, dt = outcome(run)
@@ -209,15 +216,15 @@ def main(argv=None) -> int:
     rows = []
     for case, x in images().items():
         for name, make in estimators().items():
-            msg, dt = outcome(lambda: fit_case(make, x, name))
+            msg, dt = outcome(lambda make=make, x=x, name=name: fit_case(make, x, name))
             rows.append([case, name, msg, f"{dt:.3f}"])
     for case, model, make in near_unstable_cases():
-        msg, dt = outcome(lambda: synth_case(make()))
+        msg, dt = outcome(lambda make=make: synth_case(make()))
         rows.append([case, model, msg, f"{dt:.3f}"])
     for size in [(1, 1), (1, 7), (8, 8)]:
         for model in ("sar", "car", "gmrf"):
             offs = [(0, -1)] if model == "car" else [(0, 1)]
-            msg, dt = outcome(lambda: synth_case(one_plane(model, [0.3], offs), size))
+            msg, dt = outcome(lambda m=model, o=offs, sz=size: synth_case(one_plane(m, [0.3], o), sz))
             rows.append([f"small output {size[0]}x{size[1]}", model, msg, f"{dt:.3f}"])
     rows += pyramid_rows()
     rows += divergence_rows()

@@ -259,11 +259,15 @@ def test_bad_input():
 
 
 def test_prior_matrix_and_beta0():
-    """A float prior v means V0 = v·I; β0 only rescales Σ̂ = λ / (β0 + n − 1)."""
+    """A float prior v means V0 = v·ḡ·I (ḡ: mean Gram diagonal); β0 only rescales Σ̂ = λ / (β0 + n − 1)."""
+    from torchbtf.models.car import car_gram
+
     x = torch.rand(1, 3, 24, 24, generator=_gen(17), dtype=F64)
     sup = Support.nearest(3, planes=3, kind="causal")
     a = CAREstimator(sup, prior=0.5)(x)
-    b = CAREstimator(sup, prior=0.5 * torch.eye(12, dtype=F64))(x)
+    G, _ = car_gram(x - x.mean((-2, -1), keepdim=True), sup)
+    gbar = float(torch.diagonal(G[0]).mean())
+    b = CAREstimator(sup, prior=0.5 * gbar * torch.eye(12, dtype=F64))(x)
     torch.testing.assert_close(a.coef, b.coef, rtol=0, atol=1e-14)
     c = CAREstimator(sup, prior=0.5, beta0=11.0)(x)
     n = 23 * 23  # valid pixels: one row on top and one column on the left are lost

@@ -57,3 +57,9 @@ def test_bad_input():
         pyr_up(torch.rand(1, 1, 4, 4), (10, 8))
     with pytest.raises(ValueError, match="non-empty"):
         collapse([])
+    bad = torch.rand(1, 1, 8, 8)
+    bad[0, 0, 1, 2] = float("inf")
+    with pytest.raises(ValueError, match="1 NaN/Inf"):
+        laplacian_pyramid(bad, 2)
+    with pytest.raises(ValueError, match="NaN/Inf"):
+        collapse([bad, torch.rand(1, 1, 4, 4)])

@@ -250,3 +250,17 @@ def test_bad_options():
     p = true_params(noncausal_support())
     with pytest.raises(ValueError, match="size"):
         SARSynthesizer()(p, (0, 8))
+
+
+def test_white_spectrum_has_the_distribution_of_the_fft_of_white_noise():
+    from torchbtf.models.sar import white_spectrum
+
+    H, W, n = 6, 8, 20000
+    e = white_spectrum((n, 1, H, W), torch.float64, generator=torch.Generator().manual_seed(0))
+    x = torch.fft.irfft2(e, s=(H, W))  # real white noise iff e is a valid rfft2 of it
+    assert torch.allclose(torch.fft.rfft2(x), e, atol=1e-10)  # Hermitian where it must be
+    cov = torch.cov(x.reshape(n, H * W).T)
+    assert float((cov - torch.eye(H * W, dtype=torch.float64)).abs().max()) < 0.05  # 5 σ of 0.007
+    e_odd = white_spectrum((n, 1, 5, 7), torch.float64, generator=torch.Generator().manual_seed(1))
+    x_odd = torch.fft.irfft2(e_odd, s=(5, 7))
+    assert float((torch.cov(x_odd.reshape(n, 35).T) - torch.eye(35, dtype=torch.float64)).abs().max()) < 0.05

@@ -213,6 +213,21 @@ def test_segment_btf_object_and_synthetic_groups() -> None:
         segment(btf, n_clusters=4, encoding="linear")
 
 
+def test_pixel_subsampling_keeps_the_segmentation() -> None:
+    data = pytest.importorskip("torchbtf.data")
+    a = data.sampling.ubo81()
+    samp = a[a[:, 0] <= 60][::3]
+    btf, truth = data.synthetic_btf_groups(4, samp, size=64, seed=1)
+    full = segment(btf, n_clusters=4, max_pixels=None, generator=torch.Generator().manual_seed(0))
+    sub = segment(btf, n_clusters=4, max_pixels=1024, generator=torch.Generator().manual_seed(0))  # stride 2
+    assert adjusted_rand_score(full.labels.flatten().numpy(), sub.labels.flatten().numpy()) >= 0.95
+    # Cumulative fractions from a 1024-pixel sample have std <= 0.5 / sqrt(1024) = 0.016; over
+    # 96 bins x 361 images the largest deviation stays below ~6 std = 0.1.
+    assert float((full.features - sub.features).abs().max()) < 0.1
+    with pytest.raises(ValueError, match="max_pixels"):
+        segment(btf, n_clusters=4, max_pixels=0)
+
+
 def test_segment_many_images_batched() -> None:
     # 6561 images (a Bonn-size grid) of 8x8: exercises the batched path end to end.
     g = torch.Generator().manual_seed(9)

@@ -125,8 +125,15 @@ def level_sizes(size: tuple[int, int], levels: int) -> list[tuple[int, int]]:
     return out
 
 
+def _check_finite(x: torch.Tensor) -> None:
+    # A finite sum implies finite entries; only an infinite sum needs the full check.
+    if not torch.isfinite(x.sum()) and not torch.isfinite(x).all():
+        raise ValueError(f"input contains {int((~torch.isfinite(x)).sum())} NaN/Inf values")
+
+
 def _check_levels(x: torch.Tensor, levels: int) -> None:
     _check(x)
+    _check_finite(x)
     if not isinstance(levels, int) or levels < 1:
         raise ValueError(f"levels must be a positive int, got {levels!r}")
     if levels > 1 and (x.shape[-2] < 2 ** (levels - 1) or x.shape[-1] < 2 ** (levels - 1)):
@@ -180,6 +187,7 @@ def collapse(bands: list[torch.Tensor]) -> torch.Tensor:
         raise ValueError("collapse needs a non-empty list of bands")
     for b in bands:
         _check(b)
+        _check_finite(b)
     g = bands[-1]
     for band in reversed(bands[:-1]):
         if band.shape[:2] != g.shape[:2]:

@@ -27,6 +27,7 @@ True
 
 from __future__ import annotations
 
+import math
 import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -197,9 +198,17 @@ def _cumulative_histograms(
 
 
 def _grid_and_batches(
-    source: Any, batch_size: int, encoding: str | None
+    source: Any, batch_size: int, encoding: str | None, max_pixels: int | None = None
 ) -> tuple[tuple[int, ...], bool, Iterator[tuple[torch.Tensor, torch.Tensor]]]:
-    """Return (grid shape, linear flag, iterator of (flat indices, images (n, C, H, W)))."""
+    """Return (grid shape, linear flag, iterator of (flat indices, images (n, C, H, W))).
+
+    With ``max_pixels``, images larger than that are subsampled on a regular grid (every
+    ``s``-th row and column): a histogram needs a sample of the pixels, not all of them.
+    """
+    if max_pixels is not None and (not isinstance(max_pixels, int) or max_pixels < 1):
+        raise ValueError(f"max_pixels must be a positive int or None, got {max_pixels!r}")
+    h, w = int(source.shape[-2]), int(source.shape[-1])
+    stride = 1 if max_pixels is None else max(1, math.ceil(math.sqrt(h * w / max_pixels)))
     if not isinstance(batch_size, int) or isinstance(batch_size, bool) or batch_size < 1:
         raise ValueError(f"batch_size must be a positive int, got {batch_size!r}")
     if _is_btf(source):
@@ -213,7 +222,7 @@ def _grid_and_batches(
         def btf_iter() -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
             # linear=False: values as encoded (sRGB in [0, 1], or linear for HDR BTFs).
             for v_idx, l_idx, imgs in source.batches(batch_size=batch_size, linear=False):
-                yield v_idx.to(torch.long) * num_l + l_idx.to(torch.long), imgs
+                yield v_idx.to(torch.long) * num_l + l_idx.to(torch.long), imgs[..., ::stride, ::stride]
 
         return (num_v, num_l), btf_encoding == "linear", btf_iter()
     if not isinstance(source, torch.Tensor):
@@ -231,7 +240,7 @@ def _grid_and_batches(
     def tensor_iter() -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
         for start in range(0, flat.shape[0], batch_size):
             stop = min(start + batch_size, flat.shape[0])
-            yield torch.arange(start, stop, device=flat.device), flat[start:stop]
+            yield torch.arange(start, stop, device=flat.device), flat[start:stop, :, ::stride, ::stride]
 
     return grid, enc == "linear", tensor_iter()
 
@@ -401,6 +410,7 @@ def segment(
     batch_size: int = 256,
     encoding: str | None = None,
     generator: torch.Generator | None = None,
+    max_pixels: int | None = 16384,
 ) -> Segmentation:
     """Segment the illumination/view space of a BTF by K-means on Lab cumulative histograms.
 
@@ -439,6 +449,12 @@ def segment(
         ``encoding`` is used (a contradicting value raises).
     generator : torch.Generator or None
         Source of the K-means random state; equal generator states give equal results.
+    max_pixels : int or None
+        Histograms of images with more pixels are computed on a regular subsample (every
+        ``s``-th row and column, ``s = ceil(sqrt(H W / max_pixels))``; default 16384, i.e.
+        stride 2 for 256², 7 for 800²): the features are distributions, which a regular
+        sample of ~16k pixels estimates to well under a histogram bin, at a fraction of the
+        Lab conversion cost. None uses every pixel.
 
     Returns
     -------
@@ -483,7 +499,7 @@ def segment(
     elif not isinstance(edges, torch.Tensor):
         raise TypeError(f"edges must be a str or a torch.Tensor, got {type(edges).__name__}")
 
-    grid, linear, batches = _grid_and_batches(btf, batch_size, encoding)
+    grid, linear, batches = _grid_and_batches(btf, batch_size, encoding, max_pixels)
     total = 1
     for s in grid:
         total *= s

@@ -34,7 +34,7 @@ import torch
 from torch import nn
 from torch.utils.data import IterableDataset, get_worker_info
 
-from ..models.base import FactorParams, _REGISTRY, check_size
+from ..models.base import _REGISTRY, FactorParams, check_size
 from ..models.sar import SARParams, SARSynthesizer
 from ..models.spectral import kl_inverse
 

@@ -77,6 +77,12 @@ class FactorParams:
     model: ClassVar[str] = "base"
 
     # -- generic helpers over dataclass fields -------------------------------------------
+    def _check_finite(self) -> None:
+        """Every tensor field finite: NaN/Inf params would synthesize NaN fields silently."""
+        for name, t in self._tensor_fields().items():
+            if t.is_floating_point() and not bool(torch.isfinite(t).all()):
+                raise ValueError(f"{type(self).__name__}.{name} contains NaN/Inf")
+
     def _tensor_fields(self) -> dict[str, torch.Tensor]:
         return {f.name: getattr(self, f.name) for f in dataclasses.fields(self)
                 if isinstance(getattr(self, f.name), torch.Tensor)}

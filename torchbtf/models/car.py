@@ -155,8 +155,11 @@ def _spectral_radius(coef: torch.Tensor, support: Support, n_freq: int = 16) -> 
             for k in up:
                 if offs[k][0] == -m:
                     blk = blk + gc[:, None, :, k, :] * ph[k][None, :, None, None]
-            blocks.append(torch.linalg.solve(M0, blk))
-        radius = torch.maximum(radius, torch.linalg.eigvals(companion(blocks)).abs().amax(-1).amax(-1))
+            sol, info = torch.linalg.solve_ex(M0, blk)
+            singular = (info > 0).any(-1)  # (B,): the in-row recursion has a unit-circle root
+            blocks.append(torch.where(singular[:, None, None, None], torch.zeros_like(sol), sol))
+        rad = torch.linalg.eigvals(companion(blocks)).abs().amax(-1).amax(-1)
+        radius = torch.maximum(radius, torch.where(singular, torch.full_like(rad, math.inf), rad))
     return radius
 
 
@@ -314,8 +317,12 @@ class CARParams(FactorParams):
             raise ValueError(f"noise_cov must be ({B}, {C}, {C}), got {tuple(self.noise_cov.shape)}")
         if tuple(self.mean.shape) != (B, C):
             raise ValueError(f"mean must be ({B}, {C}), got {tuple(self.mean.shape)}")
-        if not (torch.isfinite(self.coef).all() and torch.isfinite(self.noise_cov).all()):
-            raise ValueError("coef / noise_cov contain NaN/Inf")
+        self._check_finite()
+        # The recursion draws e_r = chol(Σ) ε_r: Σ must be symmetric positive definite.
+        if not torch.allclose(self.noise_cov, self.noise_cov.transpose(1, 2), rtol=1e-5, atol=1e-12):
+            raise ValueError("noise_cov must be symmetric")
+        if bool((torch.linalg.cholesky_ex(self.noise_cov.to(torch.float64)).info > 0).any()):
+            raise ValueError("noise_cov must be positive definite")
         if self.basis is not None and tuple(self.basis.shape) != (B, C, C):
             raise ValueError(f"basis must be ({B}, {C}, {C}), got {tuple(self.basis.shape)}")
         if self.spectral not in ("3d", "pca2d"):
@@ -414,7 +421,10 @@ def _with_prior(V: torch.Tensor, prior) -> torch.Tensor:
         if tuple(prior.shape) != (m, m):
             raise ValueError(f"prior V0 must be ({m}, {m}), got {tuple(prior.shape)}")
         return V + prior.to(V)
-    return V + float(prior) * torch.eye(m, dtype=V.dtype, device=V.device)
+    # Relative ridge: v times the mean diagonal of the Gram matrix, so the estimate is
+    # equivariant to the image scale (an absolute v·I would dominate dark, low-contrast images).
+    level = torch.diagonal(V, dim1=-2, dim2=-1).mean(-1).clamp_min(1e-300)  # (B,)
+    return V + float(prior) * level[:, None, None] * torch.eye(m, dtype=V.dtype, device=V.device)
 
 
 def _lambda(V: torch.Tensor, coef: torch.Tensor, support: Support) -> torch.Tensor:
@@ -481,9 +491,10 @@ class CAREstimator(nn.Module):
         Causal support. Default ``Support.nearest(3, planes=C, kind="causal")``: offsets
         ``(-1, 0), (0, -1), (-1, -1)``, every plane on every plane (the paper's "3 neighbours").
     prior : float or Tensor
-        The normal-Wishart prior ``V0``: a float ``v`` means ``v·I`` (default ``1e-6``, a weak
-        ridge that keeps ``V_x`` invertible and is negligible against ``Σ_r X X^T`` for any real
-        texture), or a full ``(C(1+η), C(1+η))`` matrix.
+        The normal-Wishart prior ``V0``: a float ``v`` means ``v·ḡ·I`` with ``ḡ`` the mean
+        diagonal entry of ``Σ_r [Y; X][Y; X]^T`` (default ``1e-6``: a weak ridge that keeps
+        ``V_x`` invertible, relative so that the estimate is equivariant to the image scale),
+        or a full ``(C(1+η), C(1+η))`` matrix (absolute).
     beta0 : float
         Prior degrees of freedom ``β0 > 1`` (default 2); ``Σ̂ = λ / (β0 + n − 1)``.
     spectral : {"3d", "pca2d"}

@@ -151,10 +151,9 @@ class GMRFParams(FactorParams):
             t = getattr(self, name)
             if tuple(t.shape) != (B, C):
                 raise ValueError(f"{name} must be ({B}, {C}), got {tuple(t.shape)}")
-        if not torch.isfinite(self.coef).all():
-            raise ValueError("coef contains NaN/Inf")
-        if (self.sigma2 <= 0).any() or not torch.isfinite(self.sigma2).all():
-            raise ValueError("sigma2 must be positive and finite")
+        self._check_finite()
+        if (self.sigma2 <= 0).any():
+            raise ValueError("sigma2 must be positive")
         if self.basis is not None and tuple(self.basis.shape) != (B, C, C):
             raise ValueError(f"basis must be ({B}, {C}, {C}), got {tuple(self.basis.shape)}")
         if self.spectral != "pca2d":

@@ -85,10 +85,9 @@ class SARParams(FactorParams):
             t = getattr(self, name)
             if tuple(t.shape) != (B, C):
                 raise ValueError(f"{name} must be ({B}, {C}), got {tuple(t.shape)}")
-        if (self.sigma2 <= 0).any() or not torch.isfinite(self.sigma2).all():
-            raise ValueError("sigma2 must be positive and finite")
-        if not torch.isfinite(self.coef).all():
-            raise ValueError("coef contains NaN/Inf")
+        self._check_finite()
+        if (self.sigma2 <= 0).any():
+            raise ValueError("sigma2 must be positive")
         if self.basis is not None and tuple(self.basis.shape) != (B, C, C):
             raise ValueError(f"basis must be ({B}, {C}, {C}), got {tuple(self.basis.shape)}")
 
@@ -190,9 +189,8 @@ def correlations(y: torch.Tensor, support: Support, method: str = "auto") -> tup
     # the zero border of y0 removes the terms that do not belong to the torus.
     Hp, Wp = H + 2 * R, W + 2 * R
     yp = torch.nn.functional.pad(y, (R, R, R, R), mode="circular").reshape(B, C, Hp * Wp)
-    y0 = torch.nn.functional.pad(y, (R, R, R, R)).reshape(B, C, Hp * Wp)
-    start, stop = R * Wp, (R + H) * Wp  # the rows that hold y; zero columns kill the rest
-    a = y0[:, :, start:stop]
+    a = torch.nn.functional.pad(y, (R, R)).reshape(B, C, H * Wp)  # rows of y, zero side columns
+    start, stop = R * Wp, (R + H) * Wp  # where the rows of y sit in yp
     out = y.new_zeros(B, C, C, n, n)
     for u in half:
         off = u[0] * Wp + u[1]
@@ -404,6 +402,28 @@ def _complex_of(dtype: torch.dtype) -> torch.dtype:
     return torch.complex64 if dtype in (torch.float32, torch.float16, torch.bfloat16) else torch.complex128
 
 
+def white_spectrum(shape, dtype: torch.dtype, device=None, generator: torch.Generator | None = None) -> torch.Tensor:
+    """The rfft2 half spectrum of unit white Gaussian noise, drawn directly (no forward FFT).
+
+    Interior columns are complex with independent ``N(0, N/2)`` real and imaginary parts; the
+    columns ``t2 = 0`` (and ``W/2`` for even W) are made Hermitian along rows, with real
+    self-conjugate entries of variance ``N``: exactly the distribution of ``rfft2(randn)``.
+
+    Shape:
+        ``shape = (B, C, H, W)`` → complex ``(B, C, H, W // 2 + 1)``.
+    """
+    B, C, H, W = shape
+    Wr = W // 2 + 1
+    z = torch.randn(B, C, H, Wr, 2, generator=generator, dtype=dtype, device=device)
+    e = torch.view_as_complex(z).mul_(math.sqrt(H * W / 2))
+    cols = [0] + ([Wr - 1] if W % 2 == 0 and Wr > 1 else [])
+    neg = (-torch.arange(H, device=e.device)) % H
+    for c in cols:
+        col = e[..., c]
+        e[..., c] = (col + col[..., neg].conj()) * (1 / math.sqrt(2))
+    return e
+
+
 def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = None,
                    filt: torch.Tensor | None = None, noise: torch.Tensor | None = None,
                    tol: float = DEFAULT_TOL, zero_mean: bool = True) -> torch.Tensor:
@@ -415,7 +435,8 @@ def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = 
 
     Shape:
         returns ``(B, C, H, W)`` in ``params.dtype``; ``noise`` (optional) is the white unit
-        noise ``ε`` of that shape, drawn from ``generator`` when not given.
+        noise ``ε`` of that shape; when not given its spectrum is drawn from ``generator``
+        directly in the frequency domain (:func:`white_spectrum`), saving the forward FFT.
     """
     H, W = check_size(size)
     B, C = params.sigma2.shape
@@ -423,10 +444,11 @@ def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = 
     if filt is None:
         filt = sar_filter(params, (H, W), _complex_of(dtype), tol)
     if noise is None:
-        noise = torch.randn(B, C, H, W, generator=generator, dtype=dtype, device=params.device)
+        e = white_spectrum((B, C, H, W), dtype, params.device, generator)
     elif tuple(noise.shape) != (B, C, H, W):
         raise ValueError(f"noise must be ({B}, {C}, {H}, {W}), got {tuple(noise.shape)}")
-    e = torch.fft.rfft2(noise.to(dtype))
+    else:
+        e = torch.fft.rfft2(noise.to(dtype))
     if zero_mean:
         e[..., 0, 0] = 0
     if filt.dim() == 4:
@@ -462,7 +484,7 @@ def _loglik_terms(coef: torch.Tensor, support: Support, size: tuple[int, int], e
 
 
 def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int = 100,
-            correlation: str = "auto") -> dict[str, Any]:
+            correlation: str = "auto", scale: torch.Tensor | None = None) -> dict[str, Any]:
     """Fit SAR coefficients to zero-mean planes ``x`` (functional core of :class:`SAREstimator`).
 
     Returns a dict with ``coef (B, T)``, ``sigma2 (B, C)`` (float64) and, for ``"ml"``,
@@ -472,6 +494,14 @@ def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int
     B, C, H, W = y.shape
     eqs = _normal_equations(y, support, correlation)
     slices = _plane_slices(support)
+    # Constant planes: C_ii(0), the variance, is (numerically) zero relative to the level.
+    var = torch.stack([c0 for _, _, c0 in eqs], 1)
+    ref = var.sqrt() + (scale.to(var) if scale is not None else 0)
+    flat = var <= (1e-12 * ref.clamp_min(1e-300)) ** 2
+    if flat.any():
+        b, c = flat.nonzero()[0].tolist()
+        raise ValueError(f"image {b} plane {c} is constant (variance {float(var[b, c]):.3g}): "
+                         "a random-field model needs texture")
     coefs = []
     for i, (G, h, c0) in enumerate(eqs):
         try:
@@ -619,20 +649,13 @@ class SAREstimator(nn.Module):
         x = check_images(x, min_size=2 * support.radius + 2)
         y = x.to(torch.float64)
         mu = y.mean(dim=(-2, -1))
-        var = (y - mu[..., None, None]).pow(2).mean(dim=(-2, -1))
-        scale = mu.abs() + var.sqrt()
-        flat = var <= (1e-12 * scale.clamp_min(1e-300)) ** 2
-        if flat.any():
-            b, c = flat.nonzero()[0].tolist()
-            raise ValueError(f"image {b} plane {c} is constant (variance {float(var[b, c]):.3g}): "
-                             "a random-field model needs texture")
         if self.spectral == "pca2d":
             mean, basis = kl_basis(y)
             z = kl_forward(y, mean, basis)
         else:
             mean, basis = mu, None
             z = y - mean[..., None, None]
-        fit = sar_fit(z, support, self.method, self.max_iter, self.correlation)
+        fit = sar_fit(z, support, self.method, self.max_iter, self.correlation, scale=mu.abs())
         coef, sigma2 = fit["coef"], fit["sigma2"]
         shrink = torch.ones(coef.shape[0], dtype=torch.float64, device=coef.device)
 

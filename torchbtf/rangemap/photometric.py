@@ -294,9 +294,12 @@ def _fit_chunk(
             g_new, cond_new = _solve_weighted(w_new, intens, lights, outer)
             # An update that would make a pixel ill-posed is not taken: it keeps its last estimate.
             ok = cond_new <= max_condition
-            g = torch.where(ok[:, None], g_new, g)
-            w = torch.where(ok[:, None], w_new, w)
-            bad = bad & ~ok
+            if bool(ok.all()):  # the usual case: skip two full-size selects
+                g, w, bad = g_new, w_new, torch.zeros_like(bad)
+            else:
+                g = torch.where(ok[:, None], g_new, g)
+                w = torch.where(ok[:, None], w_new, w)
+                bad = bad & ~ok
     fallback = bad
     g = torch.where(fallback[:, None], g_all, g)
     w = torch.where(fallback[:, None], ones, w)
@@ -310,7 +313,7 @@ def photometric_stereo(
     method: str = "irls",
     trim: tuple[float, float] = (0.1, 0.4),
     shadow_level: float = 0.02,
-    iterations: int = 6,
+    iterations: int = 4,
     tukey: float = 4.685,
     noise_floor: float = 1e-3,
     max_condition: float = 100.0,
@@ -410,8 +413,6 @@ def photometric_stereo(
             f"need iterations >= 0, tukey > 0, noise_floor >= 0, chunk_pixels >= 1; got "
             f"{iterations}, {tukey}, {noise_floor}, {chunk_pixels}"
         )
-    if not torch.isfinite(images).all():
-        raise ValueError(f"images contains {int((~torch.isfinite(images)).sum())} NaN/Inf values")
     check_light_directions(light_dirs, max_condition)
 
     dev, out_dtype = images.device, images.dtype
@@ -419,6 +420,10 @@ def photometric_stereo(
     outer = (lights[:, :, None] * lights[:, None, :]).reshape(n_l, 9)
     pinv = torch.linalg.pinv(lights)  # (3, L)
     lum = luminance(images).reshape(n_l, h * w)
+    # Positive channel weights carry any NaN/Inf of a channel into the luminance: check it there.
+    if not torch.isfinite(lum).all():
+        bad = int((~torch.isfinite(images)).sum())
+        raise ValueError(f"images contains {bad} NaN/Inf values")
     chans = images.reshape(n_l, n_c, h * w)
 
     n_pix = h * w
@@ -442,8 +447,8 @@ def photometric_stereo(
         # Second least squares with n fixed, per channel: rho_c = <w s, I_c> / <w s, s>.
         ws = wts * shade
         denom = (ws * shade).sum(dim=1).clamp_min(1e-300)
-        ich = chans[:, :, sl].permute(2, 1, 0).to(torch.float64)  # (P, C, L)
-        albedo[:, sl] = (torch.einsum("pl,pcl->pc", ws, ich) / denom[:, None]).T
+        ich = chans[:, :, sl].to(torch.float64)  # (L, C, P), no transposed copy
+        albedo[:, sl] = torch.einsum("pl,lcp->cp", ws, ich) / denom[None, :]
         resid = intens - rho[:, None] * shade
         wsum = wts.sum(dim=1)
         rms_r = ((wts * resid * resid).sum(dim=1) / wsum.clamp_min(1e-300)).sqrt()

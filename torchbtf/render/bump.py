@@ -13,6 +13,10 @@ from __future__ import annotations
 import torch
 from torch import Tensor, nn
 
+from ..data.btf import linear_to_srgb, srgb_to_linear
+from ..data.sampling import to_vectors
+from ..rangemap.integrate import height_to_normals as _rm_normals
+
 __all__ = [
     "BumpShader",
     "angles_to_vectors",
@@ -26,32 +30,10 @@ __all__ = [
 _REFLECTANCES = ("lambert", "blinn-phong")
 
 
-def srgb_to_linear(x: Tensor) -> Tensor:
-    """Decode sRGB values in [0, 1] to linear (IEC 61966-2-1), any shape.
-
-    Examples
-    --------
-    >>> float(srgb_to_linear(torch.tensor(1.0)))
-    1.0
-    """
-    x = x.clamp(0.0, 1.0)
-    return torch.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4)
-
-
-def linear_to_srgb(x: Tensor) -> Tensor:
-    """Encode linear values to sRGB in [0, 1] (clipped), any shape.
-
-    Examples
-    --------
-    >>> round(float(linear_to_srgb(srgb_to_linear(torch.tensor(0.5)))), 6)
-    0.5
-    """
-    x = x.clamp(0.0, 1.0)
-    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * x.clamp_min(1e-12) ** (1 / 2.4) - 0.055)
-
-
 def angles_to_vectors(theta: Tensor | float, phi: Tensor | float) -> Tensor:
     """Unit vectors ``(sin θ cos φ, sin θ sin φ, cos θ)`` of angles in degrees.
+
+    A broadcasting front end of :func:`torchbtf.data.sampling.to_vectors`.
 
     Shape:
         theta, phi: scalars or broadcastable tensors ``(...)``; output ``(..., 3)`` float32
@@ -65,18 +47,14 @@ def angles_to_vectors(theta: Tensor | float, phi: Tensor | float) -> Tensor:
     theta = torch.as_tensor(theta)
     phi = torch.as_tensor(phi, device=theta.device)
     dtype = theta.dtype if theta.is_floating_point() else torch.get_default_dtype()
-    t = torch.deg2rad(theta.to(torch.float64))
-    p = torch.deg2rad(phi.to(torch.float64))
-    t, p = torch.broadcast_tensors(t, p)
-    v = torch.stack((torch.sin(t) * torch.cos(p), torch.sin(t) * torch.sin(p), torch.cos(t)), -1)
-    return v.to(dtype)
+    t, p = torch.broadcast_tensors(theta.to(torch.float64), phi.to(torch.float64))
+    return to_vectors(torch.stack((t, p), -1)).to(dtype)
 
 
 def height_to_normals(height: Tensor, scale: float = 1.0) -> Tensor:
     """Unit normals of a periodic height field by central differences (CONVENTIONS.md frame).
 
-    ``p = ∂h/∂col``, ``q = −∂h/∂row``, ``n ∝ (−p, −q, 1)``; borders wrap (the roller makes
-    range maps tile seamlessly).
+    :func:`torchbtf.rangemap.height_to_normals` (periodic) of ``scale · height``, batched.
 
     Parameters
     ----------
@@ -98,10 +76,9 @@ def height_to_normals(height: Tensor, scale: float = 1.0) -> Tensor:
     if height.dim() not in (2, 3):
         raise ValueError(f"height must be (H, W) or (N, H, W), got shape {tuple(height.shape)}")
     h = height.to(torch.promote_types(height.dtype, torch.float32)) * scale
-    p = (torch.roll(h, -1, -1) - torch.roll(h, 1, -1)) / 2
-    q = -(torch.roll(h, -1, -2) - torch.roll(h, 1, -2)) / 2
-    n = torch.stack((-p, -q, torch.ones_like(h)), dim=-3) + 0.0  # + 0.0 turns -0.0 into 0.0
-    return (n / n.norm(dim=-3, keepdim=True)).to(height.dtype if height.is_floating_point() else n.dtype)
+    if h.dim() == 2:
+        return _rm_normals(h, periodic=True) + 0.0  # + 0.0 turns -0.0 into 0.0
+    return torch.stack([_rm_normals(x, periodic=True) for x in h]) + 0.0
 
 
 def _as_dirs(v: Tensor | tuple, name: str, like: Tensor) -> Tensor:
