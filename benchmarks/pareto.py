@@ -7,8 +7,9 @@ factor="sar", estimator="ls")``, support "3 neighbours" = ``Support.nearest(3, k
 
 Per configuration and BTF seed:
 
-- **fit** [s]: wall time of ``BTFSAR.fit`` (range map + segmentation + factor models), one run
-  after a global warm-up (fits are deterministic and the segmentation dominates).
+- **fit** [s]: wall time of ``BTFSAR.fit`` (range map + segmentation + factor models), the best
+  of ``fit_repeats`` runs (fits are deterministic; on a shared machine the minimum is the
+  robust estimate of their cost), after a global warm-up.
 - **syn cold / warm** [ms]: one 256² query, median over queries of distinct clusters; "cold" is
   the first query of a cluster at that size (spectral filters built), "warm" the median of two
   repeats (filters cached; CAR has no filter to cache).
@@ -63,6 +64,7 @@ from torchbtf.data import sampling, synthetic_btf
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULTS: dict[str, Any] = {"n_clusters": 20, "levels": 3, "factor": "sar", "estimator": "ls", "support": None,
                             "bins": 32}
+SAMPLE_DEPENDENT = {"levels", "n_clusters"}
 COLUMNS = ["#", "config", "group", "fit [s]", "syn cold [ms]", "syn warm [ms]", "spec [dB]", "W1 [Lab]", "ΔE",
            "error", "± se", "model [kB]", "front", "syn front"]
 
@@ -93,7 +95,7 @@ class Setting:
     fidelity_size: int = 128
     query_size: int = 256
     n_queries: int = 6
-    fit_repeats: int = 2
+    fit_repeats: int = 3
     slow_fit: float = 2.0
 
     def directions(self) -> torch.Tensor:
@@ -124,6 +126,11 @@ class Config:
             opts["support"] = getattr(Support, kind)(n, planes=3, kind=sub)
         return opts
 
+    def changes(self) -> list[str]:
+        """Names of what differs from the defaults (``BTFSAR`` arguments, ``dtype``, ``threads``)."""
+        return [*self.options, *(["dtype"] if self.dtype != torch.float32 else []),
+                *(["threads"] if self.threads != 1 else [])]
+
     def constructor(self) -> str:
         """The ``BTFSAR(...)`` arguments that differ from the defaults, as code."""
         parts = []
@@ -152,9 +159,10 @@ def full_configs() -> list[Config]:
     cfgs += [Config(f"bins {n}", "bins", {"bins": n}) for n in (8, 16, 64)]
     cfgs += [Config("float64", "dtype", dtype=torch.float64), Config("2 threads", "threads", threads=2)]
     cfgs += [
-        Config("clusters 40 + support 6", "combined", {"n_clusters": 40, "support": half(6)}),
+        Config("clusters 40 + support 10", "combined", {"n_clusters": 40, "support": half(10)}),
         Config("clusters 10 + levels 2", "combined", {"n_clusters": 10, "levels": 2}),
-        Config("levels 4 + support 6", "combined", {"levels": 4, "support": half(6)}),
+        Config("levels 1 + support 10", "combined", {"levels": 1, "support": half(10)}),
+        Config("levels 4 + support 10", "combined", {"levels": 4, "support": half(10)}),
         Config("car causal-6", "combined", {"factor": "car", "support": ("nearest", 6, "causal")}),
         Config("car causal-6 + levels 4", "combined",
                {"factor": "car", "levels": 4, "support": ("nearest", 6, "causal")}),
@@ -243,14 +251,16 @@ def evaluate(cfg: Config, btfs: list, pairs: torch.Tensor, setting: Setting) -> 
     torch.set_num_threads(cfg.threads)
     try:
         for seed, btf in zip(setting.seeds, btfs):
-            for rep in range(setting.fit_repeats):
+            best = math.inf
+            for _ in range(setting.fit_repeats):
                 model = BTFSAR(periodic=True, progress=False, **cfg.btfsar_options())
                 _, t_fit = _timed(partial(model.fit, btf, generator=torch.Generator().manual_seed(seed)))
                 if cfg.dtype == torch.float64:
                     t_fit += _refit_float64(model, btf, cfg) - model.fit_info["times"]["factor_models"]
-                fits.append(t_fit)
+                best = min(best, t_fit)
                 if t_fit > setting.slow_fit:
                     break
+            fits.append(best)
             cold, warm = time_synthesis(model, setting.query_size, setting.n_queries,
                                         torch.Generator().manual_seed(100 + seed))
             colds.append(cold)
@@ -265,7 +275,7 @@ def evaluate(cfg: Config, btfs: list, pairs: torch.Tensor, setting: Setting) -> 
         torch.set_num_threads(threads)
     per_draw = [s + e for s, e in zip(errs["spectrum_db"], errs["delta_e"])]
     return {
-        "config": cfg.name, "group": cfg.group, "fit": statistics.median(fits), "cold": statistics.fmean(colds),
+        "config": cfg.name, "group": cfg.group, "changes": cfg.changes(), "fit": statistics.fmean(fits), "cold": statistics.fmean(colds),
         "warm": statistics.fmean(warms), "spectrum_db": statistics.fmean(errs["spectrum_db"]),
         "histogram_w1": statistics.fmean(errs["histogram_w1"]), "delta_e": statistics.fmean(errs["delta_e"]),
         "error": statistics.fmean(per_draw),
@@ -323,7 +333,7 @@ def sweep(configs: list[Config], setting: Setting, log: Callable[[str], None] | 
             row = evaluate(cfg, btfs, pairs, setting)
         except UnstableModelError as e:
             nan = math.nan
-            row = {"config": cfg.name, "group": cfg.group, "fit": nan, "cold": nan, "warm": nan, "spectrum_db": nan,
+            row = {"config": cfg.name, "group": cfg.group, "changes": cfg.changes(), "fit": nan, "cold": nan, "warm": nan, "spectrum_db": nan,
                    "histogram_w1": nan, "delta_e": nan, "error": nan, "se": nan, "bytes": nan,
                    "failure": str(e)[:200]}
         rows.append(row)
@@ -373,6 +383,7 @@ def plot(rows: list[dict[str, Any]], floor: dict[str, float] | None, path: str |
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import FuncFormatter
 
     ok = [(i + 1, r) for i, r in enumerate(rows) if math.isfinite(r["error"])]
     groups = list(dict.fromkeys(r["group"] for _, r in ok))
@@ -415,13 +426,18 @@ def plot(rows: list[dict[str, Any]], floor: dict[str, float] | None, path: str |
                         xycoords=("axes fraction", "data"), textcoords="offset points", xytext=(0, 3), fontsize=7,
                         color="grey")
         ax.set_xscale("log")
+        plain = FuncFormatter(lambda v, _: f"{v:g}")  # 0.3, 2, 40 rather than 3×10⁻¹
+        ax.xaxis.set_major_formatter(plain)
+        ax.xaxis.set_minor_formatter(FuncFormatter(lambda v, _: f"{v:g}" if f"{v:.0e}"[0] in "25" else ""))
+        ax.tick_params(axis="x", which="minor", labelsize=7)
         ax.set_ylim(bottom, top + 0.05 * (top - bottom))
         ax.set_xlabel(xlabel)
         ax.set_ylabel("error = median spectrum distance [dB] + median ΔE")
         ax.grid(True, which="both", alpha=0.25)
     axes[0].set_title("run time (fit + synthesis) against error; numbers = table rows")
     axes[1].set_title("render-time cost against error")
-    axes[0].legend(fontsize=7, loc="upper right")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8, frameon=False)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.png", dir=path.parent)
@@ -465,10 +481,14 @@ def defaults_paragraph(rows: list[dict[str, Any]], query_size: int = 256) -> str
          f"{query_size}² query in {d['warm'] * 1e3:.0f} ms ({d['cold'] * 1e3:.0f} ms with cold filter caches) at "
          f"error {d['error']:.2f} ± {d['se']:.2f} (spectrum {d['spectrum_db']:.2f} dB + ΔE {d['delta_e']:.2f}); it "
          f"is {'on' if d['front'] else 'off'} the Pareto front of run time against error. ")
-    pick = None
-    if better:
-        top = min(better, key=lambda r: r["error"])
-        tied = [r for r in better if r["error"] <= top["error"] + _noise(r, top)]
+    # levels and n_clusters depend on the sample (its size, how much its appearance changes):
+    # a 64² single-material BTF cannot decide them for measured materials.
+    general = [r for r in better if not set(r.get("changes", ())) & SAMPLE_DEPENDENT]
+    specific = [r for r in better if r not in general]
+    pick, tied = None, []
+    if general:
+        top = min(general, key=lambda r: r["error"])
+        tied = [r for r in general if r["error"] <= top["error"] + _noise(r, top)]
         pick = min(tied, key=lambda r: (r["bytes"], _cost(r)))
         others = [r["config"] for r in tied if r is not pick]
         s += (f"**{pick['config']}** is clearly better at about the same cost: error {pick['error']:.2f} ± "
@@ -476,20 +496,32 @@ def defaults_paragraph(rows: list[dict[str, Any]], query_size: int = 256) -> str
               f"{_cost(pick):.2f} s against {_cost(d):.2f} s, {pick['warm'] * 1e3:.0f} ms per query, model "
               f"{pick['bytes'] / 1e3:.0f} kB against {d['bytes'] / 1e3:.0f} kB"
               + (f" (equally good within the noise: {', '.join(others)}; the smaller model wins)" if others else "")
-              + f". The numbers support the default `BTFSAR({_constructor(pick)})`. ")
+              + f". The numbers support the default `BTFSAR({_constructor(pick)})`")
+        if "support" in pick.get("changes", ()):
+            s += (" — a SAR support (CAR needs a causal one, GMRF one without cross terms), so the cleaner change "
+                  "is the SAR estimator's default support, which `BTFSAR(support=None)` uses")
+        s += ". "
+        small = min(general, key=lambda r: r["bytes"])
+        if small is not pick and small["bytes"] < pick["bytes"]:
+            s += (f"If the model file matters more (compression), **{small['config']}** is the cheaper step: error "
+                  f"{small['error']:.2f}, model {small['bytes'] / 1e3:.0f} kB. ")
     else:
         s += ("No configuration lowers the error by more than the noise at a comparable cost, so the numbers "
               "support keeping the default. ")
-    if best is not d and best is not pick:
+    if specific:
+        names = ", ".join(f"{r['config']} ({r['error']:.2f})" for r in sorted(specific, key=lambda r: r["error"]))
+        s += (f"Also better on this sample: {names}; but levels and n_clusters depend on the sample: one 64² "
+              f"single-material synthetic BTF is seen whole by few pyramid levels and varies little across "
+              f"directions, while measured 256²–800² materials need the coarse levels for their low frequencies "
+              f"and about 20 clusters (the paper) for their changes of appearance, so levels=3 and n_clusters=20 "
+              f"stay. ")
+    if best is not d and best is not pick and best not in tied:
         s += (f"The lowest error, {best['error']:.2f} (**{best['config']}**), costs {_cost(best) / _cost(d):.1f}× "
               f"the default's run time and {best['warm'] / d['warm']:.1f}× its synthesis time. ")
     if cheaper:
         names = ", ".join(f"{r['config']} ({_cost(r) / _cost(d):.2f}× the time, error {r['error']:.2f})"
                           for r in sorted(cheaper, key=_cost))
         s += f"Cheaper at an error within the noise: {names}. "
-    if any(r["group"] == "clusters" for r in cheaper + better):
-        s += ("The synthetic BTF is one material, so fewer clusters lose little here; measured materials change "
-              "appearance across directions (the paper needs about 20 clusters), so n_clusters stays 20. ")
     f64, thr = _find(rows, "float64"), _find(rows, "2 threads")
     if f64 is not None and math.isfinite(f64["error"]):
         diff = f64["error"] - d["error"]
@@ -540,7 +572,7 @@ def report(rows: list[dict[str, Any]], floor: dict[str, float] | None, setting: 
     head = [
         "# Run time against error (`benchmarks/pareto.py`)",
         "",
-        (f"Machine: {machine()}. Synthetic BTF {n_dir}×{n_dir} directions "
+        (f"Run {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())} on {machine()}. Synthetic BTF {n_dir}×{n_dir} directions "
         f"(`hemisphere({list(setting.thetas)}, {list(setting.counts)})`) at {setting.size}², seeds "
         f"{list(setting.seeds)}; fidelity on {setting.n_pairs} fixed pairs synthesized at {setting.fidelity_size}², "
         f"{setting.draws} draws per seed; timed queries {setting.query_size}² (median of {setting.n_queries} "

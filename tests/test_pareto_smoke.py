@@ -82,11 +82,16 @@ def test_report_table_and_plot(pareto, swept, tmp_path):
 
 def test_defaults_paragraph_recommends_a_dominating_config(pareto):
     base = {"group": "g", "cold": 0.01, "warm": 0.01, "spectrum_db": 1.0, "histogram_w1": 1.0, "bytes": 1e4,
-            "front": False, "syn_front": False}
-    rows = [dict(base, config="default", fit=1.0, delta_e=2.0, error=3.0, se=0.01),
-            dict(base, config="levels 2", fit=0.5, delta_e=1.0, error=2.0, se=0.01)]
+            "front": False, "syn_front": False, "se": 0.01}
+    rows = [dict(base, config="default", changes=[], fit=1.0, delta_e=2.0, error=3.0),
+            dict(base, config="support 6", changes=["support"], fit=0.9, delta_e=1.0, error=2.0),
+            dict(base, config="levels 2", changes=["levels"], fit=0.5, delta_e=0.9, error=1.9)]
     text = pareto.defaults_paragraph(rows)
     assert text.startswith("## Defaults")
-    assert "`BTFSAR(levels=2)`" in text
-    rows[1]["error"] = 2.99  # within the noise: keep the default
+    assert "`BTFSAR(support=Support.nearest(6, planes=3, kind='half'))`" in text
+    # levels and n_clusters are reported but never recommended from a small synthetic sample.
+    assert "Also better on this sample: levels 2 (1.90)" in text and "BTFSAR(levels=2)" not in text
+    rows[1]["error"] = rows[2]["error"] = 2.99  # within the noise (2 × √2 × 0.01 < 0.05): keep the default
+    assert "support keeping the default" in pareto.defaults_paragraph(rows)
+    rows[1]["error"], rows[1]["fit"] = 2.0, 2.0  # better, but twice the cost: not at a comparable cost
     assert "support keeping the default" in pareto.defaults_paragraph(rows)

@@ -9,7 +9,7 @@ import importlib
 
 from . import io, metrics, rangemap, textures
 from .btfsar import BTFSAR
-from .data import BTF, load_btf, sampling, save_btf, synthetic_btf
+from .data import BTF, TextureStream, load_btf, sampling, save_btf, synthetic_btf
 from .models import (FactorModel, FactorParams, SAREstimator, SARParams, SARSynthesizer, UnstableModelError,
                      available_models, factor_model, params_from_state, sar_standard_errors)
 from .models.car import CAREstimator, CARParams, CARSynthesizer
@@ -26,7 +26,7 @@ __all__ = [
     "BTF", "BTFSAR", "CAREstimator", "CARParams", "CARSynthesizer", "FactorModel", "FactorParams",
     "GMRFEstimator", "GMRFParams", "GMRFSynthesizer", "GaussianPyramid", "LaplacianPyramid",
     "MultiscaleModel", "MultiscaleParams", "Roller", "SAREstimator", "SARParams", "SARSynthesizer",
-    "Segmentation", "Support", "UnstableModelError", "available_models", "collapse", "factor_model",
+    "Segmentation", "Support", "TextureStream", "UnstableModelError", "available_models", "collapse", "factor_model",
     "gaussian_pyramid", "io", "laplacian_pyramid", "load_btf", "metrics", "params_from_state", "rangemap",
     "sampling", "sar_standard_errors", "save_btf", "segment", "suggest_clusters", "synthetic_btf", "textures",
 ]

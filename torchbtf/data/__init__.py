@@ -11,12 +11,14 @@ Example
 from . import sampling
 from .btf import BTF, ImageSource, linear_to_srgb, srgb_to_linear
 from .loaders import load_btf, save_btf
+from .stream import TextureStream
 from .synthetic import SyntheticTruth, synthetic_btf, synthetic_btf_groups
 
 __all__ = [
     "BTF",
     "ImageSource",
     "SyntheticTruth",
+    "TextureStream",
     "linear_to_srgb",
     "load_btf",
     "sampling",

@@ -357,8 +357,83 @@ def _is_diagonal(support: Support) -> bool:
     return all(i == j for i, j in support.offsets)
 
 
+def _polymul(P: torch.Tensor, Q: torch.Tensor) -> torch.Tensor:
+    """Product of 2D trigonometric polynomials given by centred coefficient windows.
+
+    ``P (B, p, p)``, ``Q (B, q, q)`` (odd sizes, offset 0 in the middle) → ``(B, p+q-1, p+q-1)``:
+    the full 2D convolution of the coefficients, exact in float64.
+    """
+    B, p = P.shape[0], P.shape[-1]
+    q = Q.shape[-1]
+    out = torch.nn.functional.conv2d(P.reshape(1, B, p, p), Q.flip(-1, -2).reshape(B, 1, q, q),
+                                     padding=q - 1, groups=B)
+    return out.reshape(B, p + q - 1, p + q - 1)
+
+
+def _pad_to(P: torch.Tensor, n: int) -> torch.Tensor:
+    k = (n - P.shape[-1]) // 2
+    return torch.nn.functional.pad(P, (k, k, k, k)) if k else P
+
+
+def _adjugate_polys(coef: torch.Tensor, support: Support) -> tuple[list[list[torch.Tensor]], torch.Tensor]:
+    """Coefficient windows of the adjugate entries and of ``det Λ`` (C ≤ 3), float64.
+
+    ``Λ_ij(ω) = Σ_s L_ij[s] exp(+i ω·s)`` with ``L = δ_ij δ_s0 − a_{s,i,j}``; cofactors and the
+    determinant are sums of products of these polynomials, i.e. of convolutions of the
+    windows. All are padded to the determinant's window.
+    """
+    K, R = _coef_kernel(coef.to(torch.float64), support)
+    C = support.planes
+    n = 2 * R + 1
+    L = -K
+    L[:, range(C), range(C), R, R] += 1
+    m = [[L[:, i, j] for j in range(C)] for i in range(C)]
+    if C == 1:
+        return [[_unit(m[0][0])]], m[0][0]
+    if C == 2:
+        det = _polymul(m[0][0], m[1][1]) - _polymul(m[0][1], m[1][0])
+        adj = [[m[1][1], -m[0][1]], [-m[1][0], m[0][0]]]
+    else:
+        def cof(a, b, c, d):
+            return _polymul(m[a[0]][a[1]], m[b[0]][b[1]]) - _polymul(m[c[0]][c[1]], m[d[0]][d[1]])
+
+        c00 = cof((1, 1), (2, 2), (1, 2), (2, 1))
+        c01 = cof((1, 2), (2, 0), (1, 0), (2, 2))
+        c02 = cof((1, 0), (2, 1), (1, 1), (2, 0))
+        det = _polymul(m[0][0], c00) + _polymul(m[0][1], c01) + _polymul(m[0][2], c02)
+        adj = [[c00, cof((0, 2), (2, 1), (0, 1), (2, 2)), cof((0, 1), (1, 2), (0, 2), (1, 1))],
+               [c01, cof((0, 0), (2, 2), (0, 2), (2, 0)), cof((0, 2), (1, 0), (0, 0), (1, 2))],
+               [c02, cof((0, 1), (2, 0), (0, 0), (2, 1)), cof((0, 0), (1, 1), (0, 1), (1, 0))]]
+    nd = det.shape[-1]
+    return [[_pad_to(a, nd) for a in row] for row in adj], det
+
+
+def _unit(like: torch.Tensor) -> torch.Tensor:
+    out = torch.zeros_like(like)
+    r = like.shape[-1] // 2
+    out[:, r, r] = 1
+    return out
+
+
+def _evaluate(polys: torch.Tensor, e1: torch.Tensor, e2: torch.Tensor) -> torch.Tensor:
+    """``Σ_uv P[u, v] e1[u, t1] e2[v, t2]`` for a stack ``(N, n, n)`` of real windows → ``(N, h, w)``."""
+    return e1.transpose(0, 1) @ (polys.to(e1.dtype) @ e2)
+
+
+def _filter_block_poly(adj, det_poly, sq: torch.Tensor, e1, e2, out: torch.Tensor) -> torch.Tensor:
+    """Write ``adj(ω) · diag(sq) / det(ω)`` into ``out (B, C, C, h, w)``; returns ``det (B, h, w)``."""
+    B, C = sq.shape
+    det = _evaluate(det_poly, e1, e2)
+    # Σ^{1/2} scales column j: fold it into the (real) coefficient windows before evaluating.
+    stacked = torch.stack([a * sq[:, j, None, None] for row in adj for j, a in enumerate(row)], 1)
+    vals = _evaluate(stacked.reshape(B * C * C, *det_poly.shape[-2:]), e1, e2).reshape(B, C, C, *det.shape[-2:])
+    vals.mul_((1 / det)[:, None, None])
+    out.copy_(vals)  # (a multiply with a lower-precision out= is several times slower than this)
+    return det
+
+
 def sar_filter(params: SARParams, size: tuple[int, int], dtype: torch.dtype = torch.complex128,
-               tol: float = 0.0, row_block: int = 256) -> torch.Tensor:
+               tol: float = 0.0, row_block: int | None = None) -> torch.Tensor:
     """The synthesis filter ``F_t = Λ_t^{-1} Σ^{1/2}`` on the rfft half grid.
 
     Built in float64 in blocks of rows (bounded memory at 4096² and beyond) and stored as
@@ -375,11 +450,25 @@ def sar_filter(params: SARParams, size: tuple[int, int], dtype: torch.dtype = to
     sq = params.sigma2.to(torch.float64).sqrt()
     diag = _is_diagonal(params.support)
     Wr = W // 2 + 1
+    if row_block is None:  # about 2^20 frequencies per block: one block up to ~1448², bounded beyond
+        row_block = max(1, (1 << 20) // (Wr * B))
     shape = (B, C, H, Wr) if diag else (B, C, C, H, Wr)
     F = torch.empty(shape, dtype=dtype, device=params.coef.device)
     min_det = torch.full((B,), math.inf, dtype=torch.float64, device=params.coef.device)
+    poly = not diag and C <= 3
+    if poly:
+        # Cofactors and det as exact trigonometric polynomials (small convolutions), evaluated
+        # on the grid by two matmuls each: far less memory traffic than elementwise 3×3 algebra.
+        adj, det_poly = _adjugate_polys(params.coef, params.support)
+        Rd = det_poly.shape[-1] // 2
+        e2 = _phases(W, Rd, torch.complex128, params.coef.device, real_half=True)
     for r0 in range(0, H, row_block):
         rows = slice(r0, min(H, r0 + row_block))
+        if poly:
+            e1 = _phases(H, Rd, torch.complex128, params.coef.device, rows)
+            det_abs = _filter_block_poly(adj, det_poly, sq, e1, e2, F[:, :, :, rows]).abs()
+            min_det = torch.minimum(min_det, det_abs.flatten(1).amin(1))
+            continue
         lam = sar_transfer(params.coef, params.support, (H, W), rows)
         if diag:
             d = torch.diagonal(lam, dim1=1, dim2=2).movedim(-1, 1)  # (B, C, h, w)
@@ -520,7 +609,7 @@ def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int
     if method != "ml":
         raise ValueError(f"method must be 'ls' or 'ml', got {method!r}")
     var = coef.detach().clone().requires_grad_(True)
-    opt = torch.optim.LBFGS([var], lr=1.0, max_iter=max_iter, tolerance_grad=1e-10, tolerance_change=1e-14,
+    opt = torch.optim.LBFGS([var], lr=1.0, max_iter=max_iter, tolerance_grad=1e-7, tolerance_change=1e-13,
                             history_size=20, line_search_fn="strong_wolfe")
 
     def closure():
