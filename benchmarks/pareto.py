@@ -83,7 +83,8 @@ class Setting:
     fixed fidelity pairs, ``draws`` the synthesis generators per seed, ``fidelity_size`` and
     ``query_size`` the synthesis sides of the fidelity report and of the timed queries,
     ``n_queries`` the timed queries (distinct clusters), ``fit_repeats`` the timed fits per
-    seed (fits slower than ``slow_fit`` seconds are timed once).
+    seed (fits slower than ``slow_fit`` seconds are timed once), ``cell_size`` the size [px] of
+    the synthetic material's structures (:func:`synthetic_btf`).
     """
 
     thetas: tuple[float, ...] = (0.0, 30.0, 60.0)
@@ -97,6 +98,7 @@ class Setting:
     n_queries: int = 6
     fit_repeats: int = 3
     slow_fit: float = 2.0
+    cell_size: float = 11.0
 
     def directions(self) -> torch.Tensor:
         return sampling.hemisphere(list(self.thetas), list(self.counts))
@@ -106,6 +108,9 @@ FULL = Setting()
 # The smallest setting the pipeline accepts (5 × 5 directions at 32², levels ≤ 3): smoke tests.
 QUICK = Setting(thetas=(0.0, 45.0), counts=(1, 4), size=32, seeds=(0,), n_pairs=6, draws=1, fidelity_size=32,
                 query_size=64, n_queries=2, fit_repeats=1)
+# A check of the pyramid/support findings on a larger sample with 3× larger structures.
+SCALE = Setting(thetas=(0.0, 45.0), counts=(1, 5), size=128, seeds=(0, 1), n_pairs=16, draws=2, fidelity_size=128,
+                n_queries=2, fit_repeats=1, cell_size=32.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -173,6 +178,15 @@ def full_configs() -> list[Config]:
     return cfgs
 
 
+def scale_configs() -> list[Config]:
+    """The few configurations re-measured on :data:`SCALE`."""
+    return [Config("default", "default"),
+            Config("support 10", "support", {"support": ("nearest", 10, "half")}),
+            Config("levels 1", "levels", {"levels": 1}),
+            Config("levels 1 + support 10", "combined", {"levels": 1, "support": ("nearest", 10, "half")}),
+            Config("levels 2 + support 10", "combined", {"levels": 2, "support": ("nearest", 10, "half")})]
+
+
 def quick_configs() -> list[Config]:
     """A handful of cheap configurations for :data:`QUICK` (smoke tests)."""
     return [Config("default", "default", {"n_clusters": 4}),
@@ -188,7 +202,8 @@ def quick_configs() -> list[Config]:
 
 def make_btfs(setting: Setting) -> list:
     """The synthetic BTFs ``(V, L, 3, S, S)`` of the setting, one per seed."""
-    return [synthetic_btf(sampling=setting.directions(), size=setting.size, seed=s)[0] for s in setting.seeds]
+    return [synthetic_btf(sampling=setting.directions(), size=setting.size, seed=s, cell_size=setting.cell_size)[0]
+            for s in setting.seeds]
 
 
 def fixed_pairs(btf, n: int, seed: int = 1234) -> torch.Tensor:
@@ -458,7 +473,8 @@ def _find(rows: list[dict[str, Any]], name: str) -> dict[str, Any] | None:
     return next((r for r in rows if r["config"] == name), None)
 
 
-def defaults_paragraph(rows: list[dict[str, Any]], query_size: int = 256) -> str:
+def defaults_paragraph(rows: list[dict[str, Any]], query_size: int = 256,
+                       check: list[dict[str, Any]] | None = None) -> str:
     """The "Defaults" paragraph: what the measured front says about the library defaults.
 
     A configuration is *clearly better* when its error is lower by more than twice the
@@ -510,11 +526,25 @@ def defaults_paragraph(rows: list[dict[str, Any]], query_size: int = 256) -> str
               "support keeping the default. ")
     if specific:
         names = ", ".join(f"{r['config']} ({r['error']:.2f})" for r in sorted(specific, key=lambda r: r["error"]))
-        s += (f"Also better on this sample: {names}; but levels and n_clusters depend on the sample: one 64² "
-              f"single-material synthetic BTF is seen whole by few pyramid levels and varies little across "
-              f"directions, while measured 256²–800² materials need the coarse levels for their low frequencies "
-              f"and about 20 clusters (the paper) for their changes of appearance, so levels=3 and n_clusters=20 "
-              f"stay. ")
+        s += (f"Also better on this sample: {names}. levels and n_clusters depend on the sample more than the "
+              f"other knobs: a single-material synthetic BTF varies little across directions, measured materials "
+              f"need about 20 clusters (the paper), so n_clusters stays 20. ")
+        lv = [r for r in specific if "levels" in r.get("changes", ()) and "n_clusters" not in r.get("changes", ())]
+        c = _find(check, "default") if check else None
+        if lv and c is not None and math.isfinite(c["error"]):
+            top = min(lv, key=lambda r: r["error"])
+            ct = _find(check, top["config"])
+            others = ", ".join(f"{r['config']} {r['error']:.2f}" for r in check if math.isfinite(r["error"]))
+            s += (f"The pyramid is the surprise: **{top['config']}** scores {top['error']:.2f} here")
+            if ct is not None and math.isfinite(ct["error"]):
+                s += (f", and on the larger-sample check (128², structures 3× larger, table below) it again wins "
+                      f"with {ct['error']:.2f} ({others})" if ct["error"] <= c["error"] - _noise(ct, c) else
+                      f", but not on the larger-sample check ({others})")
+            s += (". These samples have no structure beyond a few tens of pixels and the spectrum distance weighs "
+                  "its 16 linear frequency rings equally (the coarse levels act on the lowest one or two), so the "
+                  "pyramid's purpose in the paper, large-scale structure of 800² measured samples, is not tested "
+                  "here: the numbers support `levels=1` for small, fine-grained samples, and the default should "
+                  "change only after a check on a measured BTF. ")
     if best is not d and best is not pick and best not in tied:
         s += (f"The lowest error, {best['error']:.2f} (**{best['config']}**), costs {_cost(best) / _cost(d):.1f}× "
               f"the default's run time and {best['warm'] / d['warm']:.1f}× its synthesis time. ")
@@ -566,8 +596,12 @@ def _constructor(r: dict[str, Any]) -> str:
     return "…" if cfg is None else cfg.constructor()
 
 
-def report(rows: list[dict[str, Any]], floor: dict[str, float] | None, setting: Setting, extra: str = "") -> str:
-    """The markdown report: setting, table, floor, the Defaults paragraph."""
+def report(rows: list[dict[str, Any]], floor: dict[str, float] | None, setting: Setting, extra: str = "",
+           check: tuple[list[dict[str, Any]], dict[str, float] | None, Setting] | None = None) -> str:
+    """The markdown report: setting, table, floor, the Defaults paragraph, the larger-sample check.
+
+    ``check`` is ``(rows, floor, setting)`` of a second, smaller sweep (:data:`SCALE`).
+    """
     n_dir = int(sum(setting.counts))
     head = [
         "# Run time against error (`benchmarks/pareto.py`)",
@@ -596,8 +630,20 @@ def report(rows: list[dict[str, Any]], floor: dict[str, float] | None, setting: 
                       f"error {floor['error']:.3f}.")]
     if extra:
         head += ["", extra]
-    head += ["", "![run time against error](pareto.png)", "", defaults_paragraph(rows, setting.query_size), "",
-             knob_summary(rows)]
+    head += ["", "![run time against error](pareto.png)", "",
+             defaults_paragraph(rows, setting.query_size, check[0] if check else None), "", knob_summary(rows)]
+    if check is not None:
+        c_rows, c_floor, c_set = check
+        n = int(sum(c_set.counts))
+        head += ["", "## Larger-sample check", "",
+                 (f"Synthetic BTF {n}×{n} directions (`hemisphere({list(c_set.thetas)}, {list(c_set.counts)})`) at "
+                  f"{c_set.size}² with structures of {c_set.cell_size:g} px (the table above: {setting.cell_size:g} "
+                  f"px), seeds {list(c_set.seeds)}, {c_set.n_pairs} fixed pairs synthesized at {c_set.fidelity_size}², "
+                  f"{c_set.draws} draws per seed; fits timed once."),
+                 "", table(table_rows(c_rows), COLUMNS)]
+        if c_floor is not None:
+            head += ["", (f"floor: error {c_floor['error']:.3f} (spectrum {c_floor['spectrum_db']:.3f} dB, ΔE "
+                         f"{c_floor['delta_e']:.3f}).")]
     return "\n".join(head) + "\n"
 
 
@@ -638,6 +684,7 @@ def main(argv=None) -> int:
     ap.add_argument("--png", default=None, help="plot output (full run: docs/pareto.png)")
     ap.add_argument("--no-write", action="store_true", help="only print")
     ap.add_argument("--skip-ubo81", action="store_true", help="leave out the 81×81-direction run")
+    ap.add_argument("--skip-check", action="store_true", help="leave out the larger-sample check")
     args = ap.parse_args(argv)
     torch.set_num_threads(1)
     setting, configs = (QUICK, quick_configs()) if args.quick else (FULL, full_configs())
@@ -649,7 +696,11 @@ def main(argv=None) -> int:
     print(f"# Run time against error ({machine()})\n")
     rows, floor = sweep(configs, setting)
     extra = "" if args.quick or args.skip_ubo81 else ubo81_row(setting.size)
-    text = report(rows, floor, setting, extra)
+    check = None
+    if not (args.quick or args.skip_check):
+        print(f"\nlarger-sample check ({SCALE.size}², structures {SCALE.cell_size:g} px):")
+        check = (*sweep(scale_configs(), SCALE), SCALE)
+    text = report(rows, floor, setting, extra, check)
     print("\n" + text)
     if png:
         print(f"plot: {plot(rows, floor, png)}")

@@ -420,13 +420,13 @@ def _evaluate(polys: torch.Tensor, e1: torch.Tensor, e2: torch.Tensor) -> torch.
     return e1.transpose(0, 1) @ (polys.to(e1.dtype) @ e2)
 
 
-def _filter_block_poly(adj, det_poly, sq: torch.Tensor, e1, e2, out: torch.Tensor) -> torch.Tensor:
-    """Write ``adj(ω) · diag(sq) / det(ω)`` into ``out (B, C, C, h, w)``; returns ``det (B, h, w)``."""
-    B, C = sq.shape
+def _filter_block_poly(stacked: torch.Tensor, det_poly: torch.Tensor, e1, e2, out: torch.Tensor) -> torch.Tensor:
+    """Write ``adj(ω) · diag(sq) / det(ω)`` into ``out (B, C, C, h, w)``; returns ``det (B, h, w)``.
+
+    ``stacked (B·C·C, n, n)``: the adjugate windows with ``Σ^{1/2}`` folded into column j.
+    """
     det = _evaluate(det_poly, e1, e2)
-    # Σ^{1/2} scales column j: fold it into the (real) coefficient windows before evaluating.
-    stacked = torch.stack([a * sq[:, j, None, None] for row in adj for j, a in enumerate(row)], 1)
-    vals = _evaluate(stacked.reshape(B * C * C, *det_poly.shape[-2:]), e1, e2).reshape(B, C, C, *det.shape[-2:])
+    vals = _evaluate(stacked, e1, e2).reshape(out.shape)
     vals.mul_((1 / det)[:, None, None])
     out.copy_(vals)  # (a multiply with a lower-precision out= is several times slower than this)
     return det
@@ -450,8 +450,8 @@ def sar_filter(params: SARParams, size: tuple[int, int], dtype: torch.dtype = to
     sq = params.sigma2.to(torch.float64).sqrt()
     diag = _is_diagonal(params.support)
     Wr = W // 2 + 1
-    if row_block is None:  # about 2^20 frequencies per block: one block up to ~1448², bounded beyond
-        row_block = max(1, (1 << 20) // (Wr * B))
+    if row_block is None:  # ~8 MB of float64 work per block: cache-friendly, memory bounded at any size
+        row_block = max(8, (8 << 20) // (16 * C * C * Wr * B))
     shape = (B, C, H, Wr) if diag else (B, C, C, H, Wr)
     F = torch.empty(shape, dtype=dtype, device=params.coef.device)
     min_det = torch.full((B,), math.inf, dtype=torch.float64, device=params.coef.device)
@@ -460,13 +460,16 @@ def sar_filter(params: SARParams, size: tuple[int, int], dtype: torch.dtype = to
         # Cofactors and det as exact trigonometric polynomials (small convolutions), evaluated
         # on the grid by two matmuls each: far less memory traffic than elementwise 3×3 algebra.
         adj, det_poly = _adjugate_polys(params.coef, params.support)
+        # Σ^{1/2} scales column j: fold it into the (real) coefficient windows before evaluating.
+        stacked = torch.stack([a * sq[:, j, None, None] for row in adj for j, a in enumerate(row)], 1)
+        stacked = stacked.reshape(B * C * C, *det_poly.shape[-2:])
         Rd = det_poly.shape[-1] // 2
         e2 = _phases(W, Rd, torch.complex128, params.coef.device, real_half=True)
+        e1_all = _phases(H, Rd, torch.complex128, params.coef.device)
     for r0 in range(0, H, row_block):
         rows = slice(r0, min(H, r0 + row_block))
         if poly:
-            e1 = _phases(H, Rd, torch.complex128, params.coef.device, rows)
-            det_abs = _filter_block_poly(adj, det_poly, sq, e1, e2, F[:, :, :, rows]).abs()
+            det_abs = _filter_block_poly(stacked, det_poly, e1_all[:, rows], e2, F[:, :, :, rows]).abs()
             min_det = torch.minimum(min_det, det_abs.flatten(1).amin(1))
             continue
         lam = sar_transfer(params.coef, params.support, (H, W), rows)
@@ -491,12 +494,15 @@ def _complex_of(dtype: torch.dtype) -> torch.dtype:
     return torch.complex64 if dtype in (torch.float32, torch.float16, torch.bfloat16) else torch.complex128
 
 
-def white_spectrum(shape, dtype: torch.dtype, device=None, generator: torch.Generator | None = None) -> torch.Tensor:
+def white_spectrum(shape, dtype: torch.dtype, device=None, generator: torch.Generator | None = None,
+                   scaled: bool = True) -> torch.Tensor:
     """The rfft2 half spectrum of unit white Gaussian noise, drawn directly (no forward FFT).
 
     Interior columns are complex with independent ``N(0, N/2)`` real and imaginary parts; the
     columns ``t2 = 0`` (and ``W/2`` for even W) are made Hermitian along rows, with real
     self-conjugate entries of variance ``N``: exactly the distribution of ``rfft2(randn)``.
+
+    ``scaled=False`` leaves out the factor ``sqrt(N / 2)`` (callers fold it into a later pass).
 
     Shape:
         ``shape = (B, C, H, W)`` → complex ``(B, C, H, W // 2 + 1)``.
@@ -504,7 +510,9 @@ def white_spectrum(shape, dtype: torch.dtype, device=None, generator: torch.Gene
     B, C, H, W = shape
     Wr = W // 2 + 1
     z = torch.randn(B, C, H, Wr, 2, generator=generator, dtype=dtype, device=device)
-    e = torch.view_as_complex(z).mul_(math.sqrt(H * W / 2))
+    e = torch.view_as_complex(z)
+    if scaled:
+        e.mul_(math.sqrt(H * W / 2))
     cols = [0] + ([Wr - 1] if W % 2 == 0 and Wr > 1 else [])
     neg = (-torch.arange(H, device=e.device)) % H
     for c in cols:
@@ -532,8 +540,10 @@ def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = 
     dtype = params.dtype
     if filt is None:
         filt = sar_filter(params, (H, W), _complex_of(dtype), tol)
+    scale = 1.0
     if noise is None:
-        e = white_spectrum((B, C, H, W), dtype, params.device, generator)
+        e = white_spectrum((B, C, H, W), dtype, params.device, generator, scaled=False)
+        scale = math.sqrt(H * W / 2)  # applied with the mean, in the same pass
     elif tuple(noise.shape) != (B, C, H, W):
         raise ValueError(f"noise must be ({B}, {C}, {H}, {W}), got {tuple(noise.shape)}")
     else:
@@ -545,11 +555,11 @@ def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = 
     else:
         y = filt[:, :, 0] * e[:, 0:1]
         for j in range(1, C):
-            y = y + filt[:, :, j] * e[:, j:j + 1]
+            y.addcmul_(filt[:, :, j], e[:, j:j + 1])
     z = torch.fft.irfft2(y, s=(H, W))
     if params.basis is not None:
-        return kl_inverse(z, params.mean, params.basis)
-    return z + params.mean.to(dtype)[..., None, None]
+        return kl_inverse(z, params.mean, params.basis * scale)
+    return torch.add(params.mean.to(dtype)[..., None, None], z, alpha=scale)
 
 
 # ---------------------------------------------------------------------------- estimation
