@@ -17,11 +17,11 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import machine, median_time, table  # noqa: E402
+from _util import machine, median_time, table
 
-from torchbtf import BTFSAR  # noqa: E402
-from torchbtf.data import sampling, synthetic_btf  # noqa: E402
-from torchbtf.metrics import fidelity_report  # noqa: E402
+from torchbtf import BTFSAR
+from torchbtf.data import sampling, synthetic_btf
+from torchbtf.metrics import fidelity_report
 
 TARGETS = {"fit_s": 60.0, "peak_gb": 4.0, "synth_s": 0.3, "ratio": 5000.0}
 
@@ -68,7 +68,7 @@ def main(argv=None) -> int:
     cold_med = sorted(cold)[len(cold) // 2]
     rows = [
         [f"render synthetic BTF 81×81×{args.size}²×3", f"{t_render:.1f} s", "–", "–"],
-        [f"fit (n_clusters=20, levels=3, SAR LS)", f"{t_fit:.1f} s", f"≤ {TARGETS['fit_s']:.0f} s",
+        ["fit (n_clusters=20, levels=3, SAR LS)", f"{t_fit:.1f} s", f"≤ {TARGETS['fit_s']:.0f} s",
          "yes" if t_fit <= TARGETS["fit_s"] else "no"],
         ["  of which range map / segmentation / factor models",
          " / ".join(f"{v:.2f}" for v in model.fit_info["times"].values()) + " s", "–", "–"],

@@ -15,9 +15,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _util import machine, median_time, table  # noqa: E402
+from _util import machine, median_time, table
 
-from torchbtf import SAREstimator, SARSynthesizer, Support  # noqa: E402
+from torchbtf import SAREstimator, SARSynthesizer, Support
 
 PAPER = {"analysis": 0.25, "synthesis": 1.35}
 TARGETS = {"ls800": 0.040, "cached": 1.5, "cold": 3.0, "ml256": 3.0}
@@ -46,6 +46,60 @@ def known_field(support: Support, dtype) -> torch.Tensor:
     return SARSynthesizer()(p, (256, 256), generator=torch.Generator().manual_seed(2)).to(dtype)
 
 
+def run(dtype, repeats: int) -> tuple[list, list]:
+    """The rows of one dtype and whether each target was met."""
+    name = str(dtype).replace("torch.", "")
+    x800 = training_image(800, dtype)
+    est = SAREstimator(Support.nearest(3, planes=3))
+    t_ls = median_time(lambda: est(x800), repeats)
+    params = est(x800)
+    x256 = training_image(256, dtype)
+    # ML needs a non-causal support (on a half support LS is already the exact ML): the
+    # identifiable two-sided one of the tests, (0, ±1), (1, 0) per plane, (0, 1), (1, 0) across.
+    ml_sup = Support({(i, j): [(0, 1), (1, 0), (0, -1)] if i == j else [(0, 1), (1, 0)]
+                      for i in range(3) for j in range(3)}, 3)
+    known = known_field(ml_sup, dtype)
+    ml_est = SAREstimator(ml_sup, method="ml", stabilize=True)
+    t_ml = median_time(lambda: ml_est(known), 3, warmup=0)
+    ml_known = ml_est(known)
+    ml_err = float((ml_known.coef.double() - known_coef(ml_sup)).abs().max())
+    t_ml_wood = median_time(lambda: ml_est(x256), 1, warmup=0)
+    ml_wood = ml_est(x256).info
+    g = torch.Generator().manual_seed(0)
+    syn = SARSynthesizer()
+    size = (512, 512)
+
+    def baseline():
+        e = torch.randn(1, 3, *size, generator=g, dtype=dtype)
+        return torch.fft.irfft2(torch.fft.rfft2(e), s=size)
+
+    t_base = median_time(baseline, repeats)
+    syn(params, size, generator=g)
+    t_cached = median_time(lambda: syn(params, size, generator=g), repeats)
+
+    def cold():
+        syn.clear_cache()
+        return syn(params, size, generator=g)
+
+    t_cold = median_time(cold, repeats)
+    rows = [
+        [f"LS fit 800²×3 ({name})", f"{t_ls * 1e3:.1f} ms", f"{PAPER['analysis']} s", f"{PAPER['analysis'] / t_ls:.0f}×",
+         f"≤ {TARGETS['ls800'] * 1e3:.0f} ms"],
+        [(f"ML fit 256²×3, known non-causal SAR ({name}, {ml_known.info['iterations']} LBFGS it., "
+          f"max coef error {ml_err:.4f})"), f"{t_ml:.2f} s", "–", "–", f"≤ {TARGETS['ml256']} s"],
+        [f"ML fit 256²×3, wood ({name}, {ml_wood['iterations']} it., converged={ml_wood['converged']})",
+         f"{t_ml_wood:.2f} s", "–", "–", "–"],
+        [f"baseline noise+rfft2+irfft2 512²×3 ({name})", f"{t_base * 1e3:.1f} ms", "–", "–", "–"],
+        [f"synthesis 512²×3 cached filter ({name})", f"{t_cached * 1e3:.1f} ms ({t_cached / t_base:.2f}× base)",
+         f"{PAPER['synthesis']} s", f"{PAPER['synthesis'] / t_cached:.0f}×", f"≤ {TARGETS['cached']}× base"],
+        [f"synthesis 512²×3 cold ({name})", f"{t_cold * 1e3:.1f} ms ({t_cold / t_base:.2f}× base)",
+         f"{PAPER['synthesis']} s", f"{PAPER['synthesis'] / t_cold:.0f}×", f"≤ {TARGETS['cold']}× base"],
+    ]
+    checks = [t_ls <= TARGETS["ls800"], t_cached <= TARGETS["cached"] * t_base,
+              t_cold <= TARGETS["cold"] * t_base, t_ml <= TARGETS["ml256"]]
+    return rows, checks
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--threads", type=int, default=None)
@@ -54,59 +108,11 @@ def main(argv=None) -> int:
     if args.threads:
         torch.set_num_threads(args.threads)
     print(f"# SAR benchmark ({machine()})\n")
-    support = Support.nearest(3, planes=3)
-    rows = []
-    checks = []
+    rows, checks = [], []
     for dtype in (torch.float32, torch.float64):
-        name = str(dtype).replace("torch.", "")
-        x800 = training_image(800, dtype)
-        est = SAREstimator(support)
-        t_ls = median_time(lambda: est(x800), args.repeats)
-        params = est(x800)
-        x256 = training_image(256, dtype)
-        # ML needs a non-causal support (on a half support LS is already the exact ML): the
-        # identifiable two-sided one of the tests, (0, ±1), (1, 0) per plane, (0, 1), (1, 0) across.
-        ml_sup = Support({(i, j): [(0, 1), (1, 0), (0, -1)] if i == j else [(0, 1), (1, 0)]
-                          for i in range(3) for j in range(3)}, 3)
-        known = known_field(ml_sup, dtype)
-        ml_est = SAREstimator(ml_sup, method="ml", stabilize=True)
-        t_ml = median_time(lambda: ml_est(known), 3, warmup=0)
-        ml_known = ml_est(known)
-        ml_err = float((ml_known.coef.double() - known_coef(ml_sup)).abs().max())
-        t_ml_wood = median_time(lambda: ml_est(x256), 1, warmup=0)
-        ml_wood = ml_est(x256).info
-        g = torch.Generator().manual_seed(0)
-        syn = SARSynthesizer()
-        size = (512, 512)
-
-        def baseline():
-            e = torch.randn(1, 3, *size, generator=g, dtype=dtype)
-            return torch.fft.irfft2(torch.fft.rfft2(e), s=size)
-
-        t_base = median_time(baseline, args.repeats)
-        syn(params, size, generator=g)
-        t_cached = median_time(lambda: syn(params, size, generator=g), args.repeats)
-
-        def cold():
-            syn.clear_cache()
-            return syn(params, size, generator=g)
-
-        t_cold = median_time(cold, args.repeats)
-        rows += [
-            [f"LS fit 800²×3 ({name})", f"{t_ls * 1e3:.1f} ms", f"{PAPER['analysis']} s", f"{PAPER['analysis'] / t_ls:.0f}×",
-             f"≤ {TARGETS['ls800'] * 1e3:.0f} ms"],
-            [f"ML fit 256²×3, known non-causal SAR ({name}, {ml_known.info['iterations']} LBFGS it., "
-             f"max coef error {ml_err:.4f})", f"{t_ml:.2f} s", "–", "–", f"≤ {TARGETS['ml256']} s"],
-            [f"ML fit 256²×3, wood ({name}, {ml_wood['iterations']} it., converged={ml_wood['converged']})",
-             f"{t_ml_wood:.2f} s", "–", "–", "–"],
-            [f"baseline noise+rfft2+irfft2 512²×3 ({name})", f"{t_base * 1e3:.1f} ms", "–", "–", "–"],
-            [f"synthesis 512²×3 cached filter ({name})", f"{t_cached * 1e3:.1f} ms ({t_cached / t_base:.2f}× base)",
-             f"{PAPER['synthesis']} s", f"{PAPER['synthesis'] / t_cached:.0f}×", f"≤ {TARGETS['cached']}× base"],
-            [f"synthesis 512²×3 cold ({name})", f"{t_cold * 1e3:.1f} ms ({t_cold / t_base:.2f}× base)",
-             f"{PAPER['synthesis']} s", f"{PAPER['synthesis'] / t_cold:.0f}×", f"≤ {TARGETS['cold']}× base"],
-        ]
-        checks += [t_ls <= TARGETS["ls800"], t_cached <= TARGETS["cached"] * t_base,
-                   t_cold <= TARGETS["cold"] * t_base, t_ml <= TARGETS["ml256"]]
+        r, c = run(dtype, args.repeats)
+        rows += r
+        checks += c
     print(table(rows, ["step", "ours (median)", "paper", "paper/ours", "target"]))
     print(f"\ntargets met: {sum(checks)}/{len(checks)}")
     return 0

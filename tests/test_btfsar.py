@@ -35,7 +35,7 @@ def test_fit_tables_and_shapes(model, btf):
 
 
 def test_synthesis_any_size_direction_and_determinism(model, btf):
-    g = lambda: torch.Generator().manual_seed(3)  # noqa: E731
+    g = lambda: torch.Generator().manual_seed(3)
     a = model.synthesize(30, 90, 0, 0, size=(96, 80), generator=g())
     b = model.synthesize(30, 90, 0, 0, size=(96, 80), generator=g())
     assert a.shape == (3, 96, 80) and torch.equal(a, b)
@@ -77,7 +77,7 @@ def test_only_the_needed_cluster_and_levels_are_computed(model):
 
 
 def test_bump_shading_follows_the_light(model):
-    g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    g = lambda: torch.Generator().manual_seed(0)
     flat = model.synthesize(45, 0, 0, 0, size=(48, 48), generator=g())
     bumped = model.synthesize(45, 0, 0, 0, size=(48, 48), generator=g(), shading="bump")
     assert not torch.allclose(flat, bumped)
@@ -97,7 +97,7 @@ def test_save_load_round_trip_is_bit_exact(model, tmp_path, btf):
     assert torch.equal(loaded.height_tile, model.height_tile)
     for a, b in zip(model.params.levels, loaded.params.levels):
         assert torch.equal(a.coef, b.coef) and torch.equal(a.sigma2, b.sigma2) and a.support == b.support
-    g = lambda: torch.Generator().manual_seed(5)  # noqa: E731
+    g = lambda: torch.Generator().manual_seed(5)
     assert torch.equal(model.synthesize(60, 0, 30, 90, size=(40, 40), generator=g()),
                        loaded.synthesize(60, 0, 30, 90, size=(40, 40), generator=g()))
     # Compression ratio from real byte counts.

@@ -2,7 +2,14 @@ import pytest
 import torch
 
 import torchbtf
-from torchbtf.pyramid import collapse, gaussian_pyramid, laplacian_pyramid, level_sizes, pyr_down, pyr_up
+from torchbtf.pyramid import (
+    collapse,
+    gaussian_pyramid,
+    laplacian_pyramid,
+    level_sizes,
+    pyr_down,
+    pyr_up,
+)
 
 
 @pytest.mark.parametrize("size", [(64, 64), (33, 47), (31, 20), (5, 9), (2, 3)])

@@ -5,9 +5,16 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 import torch
 
-from torchbtf import SAREstimator, SARParams, SARSynthesizer, Support, UnstableModelError, sar_standard_errors
-from torchbtf.models.sar import sar_loglik
+from torchbtf import (
+    SAREstimator,
+    SARParams,
+    SARSynthesizer,
+    Support,
+    UnstableModelError,
+    sar_standard_errors,
+)
 from torchbtf.models import params_from_state
+from torchbtf.models.sar import sar_loglik
 
 
 def noncausal_support():

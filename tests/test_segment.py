@@ -217,7 +217,7 @@ def test_pixel_subsampling_keeps_the_segmentation() -> None:
     data = pytest.importorskip("torchbtf.data")
     a = data.sampling.ubo81()
     samp = a[a[:, 0] <= 60][::3]
-    btf, truth = data.synthetic_btf_groups(4, samp, size=64, seed=1)
+    btf, _ = data.synthetic_btf_groups(4, samp, size=64, seed=1)
     full = segment(btf, n_clusters=4, max_pixels=None, generator=torch.Generator().manual_seed(0))
     sub = segment(btf, n_clusters=4, max_pixels=1024, generator=torch.Generator().manual_seed(0))  # stride 2
     assert adjusted_rand_score(full.labels.flatten().numpy(), sub.labels.flatten().numpy()) >= 0.95

@@ -10,12 +10,28 @@ import importlib
 from . import io, metrics, rangemap, textures
 from .btfsar import BTFSAR
 from .data import BTF, TextureStream, load_btf, sampling, save_btf, synthetic_btf
-from .models import (FactorModel, FactorParams, SAREstimator, SARParams, SARSynthesizer, UnstableModelError,
-                     available_models, factor_model, params_from_state, sar_standard_errors)
+from .models import (
+    FactorModel,
+    FactorParams,
+    SAREstimator,
+    SARParams,
+    SARSynthesizer,
+    UnstableModelError,
+    available_models,
+    factor_model,
+    params_from_state,
+    sar_standard_errors,
+)
 from .models.car import CAREstimator, CARParams, CARSynthesizer
 from .models.gmrf import GMRFEstimator, GMRFParams, GMRFSynthesizer
 from .multiscale import MultiscaleModel, MultiscaleParams
-from .pyramid import GaussianPyramid, LaplacianPyramid, collapse, gaussian_pyramid, laplacian_pyramid
+from .pyramid import (
+    GaussianPyramid,
+    LaplacianPyramid,
+    collapse,
+    gaussian_pyramid,
+    laplacian_pyramid,
+)
 from .roller import Roller
 from .segment import Segmentation, segment, suggest_clusters
 from .support import Support

@@ -148,7 +148,7 @@ class BTFSAR:
         self._check_fitted()
         return self.params.levels[0].device
 
-    def to(self, device) -> "BTFSAR":
+    def to(self, device) -> BTFSAR:
         """Move the parameters (and cached state) to ``device``; returns ``self``."""
         self._check_fitted()
         self.params = self.params.to(device)
@@ -160,7 +160,7 @@ class BTFSAR:
         self.counters: dict[str, Any] = {"clusters_synthesized": set(), "calls": 0}
 
     # ------------------------------------------------------------------ fit
-    def fit(self, btf, generator: torch.Generator | None = None) -> "BTFSAR":
+    def fit(self, btf, generator: torch.Generator | None = None) -> BTFSAR:
         """Fit the model to a BTF (``torchbtf.BTF``); returns ``self``."""
         from tqdm.auto import tqdm
 
@@ -407,7 +407,7 @@ class BTFSAR:
         return path
 
     @classmethod
-    def load(cls, path: str | os.PathLike) -> "BTFSAR":
+    def load(cls, path: str | os.PathLike) -> BTFSAR:
         """Read a model written by :meth:`save` (no pickle). Clear errors for bad files."""
         path = Path(path)
         if not path.is_file():

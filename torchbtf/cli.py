@@ -12,14 +12,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
 
 import torch
 
-__all__ = ["main", "save_texture", "demo"]
+__all__ = ["demo", "main", "save_texture"]
 
 
 def save_texture(path: str | Path, image: torch.Tensor, encoding: str = "srgb") -> Path:
@@ -85,10 +84,10 @@ def _cmd_info(a) -> int:
     counts = torch.bincount(model.labels.flatten(), minlength=model.n_clusters).tolist()
     lines = [repr(model), f"file: {a.model} ({size} bytes)",
              f"measured directions: {model.view_angles.shape[0]} views x {model.light_angles.shape[0]} lights",
-             f"fitted image size: {model.fit_size[0]}x{model.fit_size[1]}, channels {model.channels}, "
-             f"encoding {model.encoding}",
-             f"range-map tile: {tuple(model.height_tile.shape)}, height range "
-             f"{float(model.height_tile.max() - model.height_tile.min()):.3f} px",
+             (f"fitted image size: {model.fit_size[0]}x{model.fit_size[1]}, channels {model.channels}, "
+              f"encoding {model.encoding}"),
+             (f"range-map tile: {tuple(model.height_tile.shape)}, height range "
+              f"{float(model.height_tile.max() - model.height_tile.min()):.3f} px"),
              f"images per cluster: {counts}"]
     for k, p in enumerate(model.params.levels):
         lines.append(f"level {k}: {p.model} params, {p.support.num_terms} coefficients per cluster")
@@ -138,8 +137,8 @@ def demo(out: str | Path = "demo_out", quick: bool = False, seed: int = 0) -> st
     save_texture(out / "wood_training.png", wood[0])
     save_texture(out / f"wood_sar_{big}.png", syn)
     lines += [f"## 1. SAR on a real texture (wood crop of skimage coffee, {wood.shape[-2]}x{wood.shape[-1]})",
-              f"3-level Laplacian pyramid, one 3D SAR per level, support {wp.levels[0].support.num_terms} terms "
-              "(\"3 neighbours\" per plane pair + cross-plane terms), least squares",
+              (f"3-level Laplacian pyramid, one 3D SAR per level, support {wp.levels[0].support.num_terms} terms "
+              "(\"3 neighbours\" per plane pair + cross-plane terms), least squares"),
               f"fit: {t_fit * 1e3:.1f} ms; synthesis {big}x{big}: {t_syn * 1e3:.1f} ms",
               f"-> {out / 'wood_training.png'}, {out / f'wood_sar_{big}.png'}"]
     for k, p in enumerate(wp.levels):
@@ -177,14 +176,14 @@ def demo(out: str | Path = "demo_out", quick: bool = False, seed: int = 0) -> st
     rep = fidelity_report(model, btf, generator=torch.Generator().manual_seed(seed), n_pairs=8 if quick else 16)
     ratio = model.compression_ratio(btf, path)
     lines += [f"## 2. BTF-SAR on the synthetic BTF ({btf.shape[0]} views x {btf.shape[1]} lights, {size}x{size})",
-              f"synthetic BTF rendered in {t_btf:.2f} s; fit in {t_fit:.2f} s "
-              f"({', '.join(f'{k} {v:.2f} s' for k, v in model.fit_info['times'].items())})",
-              f"model file {path} ({path.stat().st_size} bytes), compression {ratio:.0f}:1 "
-              f"(BTF as stored: {btf.nbytes_stored} bytes)",
+              (f"synthetic BTF rendered in {t_btf:.2f} s; fit in {t_fit:.2f} s "
+              f"({', '.join(f'{k} {v:.2f} s' for k, v in model.fit_info['times'].items())})"),
+              (f"model file {path} ({path.stat().st_size} bytes), compression {ratio:.0f}:1 "
+              f"(BTF as stored: {btf.nbytes_stored} bytes)"),
               f"synthesis of one 256x256 query: {t_q * 1e3:.1f} ms (mean of {len(queries)})",
               f"queries (theta_i, phi_i, theta_v, phi_v): {queries}",
-              f"-> {out / 'btf_syntheses.png'} (top: smooth texture, bottom: bump-shaded), "
-              f"{out / 'btf_measured.png'} (nearest measured images)",
+              (f"-> {out / 'btf_syntheses.png'} (top: smooth texture, bottom: bump-shaded), "
+              f"{out / 'btf_measured.png'} (nearest measured images)"),
               "", "fidelity (synthesis vs measured, same directions):", str(rep)]
     report = "\n".join(lines) + "\n"
     from .io import atomic_open

@@ -12,10 +12,16 @@ from typing import Any
 
 import torch
 
-from .models.base import FactorModel, FactorParams, check_size, factor_model, params_from_state
+from .models.base import (
+    FactorModel,
+    FactorParams,
+    check_size,
+    factor_model,
+    params_from_state,
+)
 from .pyramid import collapse, laplacian_pyramid, level_sizes
 
-__all__ = ["MultiscaleParams", "MultiscaleModel"]
+__all__ = ["MultiscaleModel", "MultiscaleParams"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -29,10 +35,10 @@ class MultiscaleParams:
     def batch_size(self) -> int:
         return self.levels[0].batch_size
 
-    def select(self, b) -> "MultiscaleParams":
+    def select(self, b) -> MultiscaleParams:
         return MultiscaleParams(tuple(p.select(b) for p in self.levels), self.factor)
 
-    def to(self, *args, **kwargs) -> "MultiscaleParams":
+    def to(self, *args, **kwargs) -> MultiscaleParams:
         return MultiscaleParams(tuple(p.to(*args, **kwargs) for p in self.levels), self.factor)
 
     def to_state(self, prefix: str = "") -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
@@ -45,7 +51,7 @@ class MultiscaleParams:
         return tensors, {"factor": self.factor, "levels": metas}
 
     @classmethod
-    def from_state(cls, tensors: dict[str, torch.Tensor], meta: dict[str, Any], prefix: str = "") -> "MultiscaleParams":
+    def from_state(cls, tensors: dict[str, torch.Tensor], meta: dict[str, Any], prefix: str = "") -> MultiscaleParams:
         levels = tuple(params_from_state(tensors, m, f"{prefix}level{k}.") for k, m in enumerate(meta["levels"]))
         return cls(levels, meta["factor"])
 

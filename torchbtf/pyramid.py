@@ -17,8 +17,17 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-__all__ = ["binomial_kernel", "pyr_down", "pyr_up", "gaussian_pyramid", "laplacian_pyramid",
-           "collapse", "level_sizes", "GaussianPyramid", "LaplacianPyramid"]
+__all__ = [
+    "GaussianPyramid",
+    "LaplacianPyramid",
+    "binomial_kernel",
+    "collapse",
+    "gaussian_pyramid",
+    "laplacian_pyramid",
+    "level_sizes",
+    "pyr_down",
+    "pyr_up",
+]
 
 
 def binomial_kernel(dtype: torch.dtype = torch.float32, device=None) -> torch.Tensor:

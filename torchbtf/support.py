@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Iterable, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 
 import torch
 
@@ -16,7 +16,7 @@ Offset = tuple[int, int]
 Pair = tuple[int, int]
 Term = tuple[int, int, Offset]
 
-__all__ = ["Support", "is_causal", "in_half"]
+__all__ = ["Support", "in_half", "is_causal"]
 
 
 def is_causal(s: Offset) -> bool:
@@ -96,7 +96,7 @@ class Support:
     # ------------------------------------------------------------------ constructors
     @classmethod
     def hierarchical(cls, order: int, planes: int = 3, cross: bool = True, kind: str = "full",
-                     instantaneous: bool | str = "lower") -> "Support":
+                     instantaneous: bool | str = "lower") -> Support:
         """Hierarchical neighbourhood of ``order`` (order 1: 4 nearest, 2: 8, 3: 12, ...).
 
         ``cross=True`` lets every plane use every other plane at the same offsets and at
@@ -114,7 +114,7 @@ class Support:
         """
         if not isinstance(order, int) or order < 1:
             raise ValueError(f"order must be a positive int, got {order!r}")
-        radius = int(math.isqrt(order * 4)) + 2
+        radius = math.isqrt(order * 4) + 2
         offs = _ordered_offsets(radius)
         lengths = sorted({a * a + b * b for a, b in offs})[:order]
         keep = _kind_filter(kind)
@@ -123,7 +123,7 @@ class Support:
 
     @classmethod
     def nearest(cls, n: int, planes: int = 3, cross: bool = True, kind: str = "half",
-                instantaneous: bool | str = "lower") -> "Support":
+                instantaneous: bool | str = "lower") -> Support:
         """The first ``n`` offsets of the hierarchical ordering within ``kind``, per plane pair.
 
         The paper's Table 1 setting "3 neighbours" is ``Support.nearest(3)`` (offsets (0, 1),
@@ -132,12 +132,12 @@ class Support:
         if not isinstance(n, int) or n < 1:
             raise ValueError(f"n must be a positive int, got {n!r}")
         keep = _kind_filter(kind)
-        spatial = [s for s in _ordered_offsets(int(math.isqrt(n)) + 3) if keep(s)][:n]
+        spatial = [s for s in _ordered_offsets(math.isqrt(n) + 3) if keep(s)][:n]
         return cls._with_cross(spatial, planes, cross, kind, instantaneous)
 
     @classmethod
     def _with_cross(cls, spatial: list[Offset], planes: int, cross: bool, kind: str,
-                    instantaneous: bool | str = "lower") -> "Support":
+                    instantaneous: bool | str = "lower") -> Support:
         if not isinstance(planes, int) or planes < 1:
             raise ValueError(f"planes must be a positive int, got {planes!r}")
         if instantaneous not in (True, False, "lower"):
@@ -154,7 +154,7 @@ class Support:
 
     @classmethod
     def from_correlation(cls, x: torch.Tensor, budget: int = 3, radius: int = 4, cross: bool = True,
-                         kind: str = "full", threshold: float | None = None) -> "Support":
+                         kind: str = "full", threshold: float | None = None) -> Support:
         """Select offsets by spatial (cross-)correlation of the zero-mean planes of ``x``.
 
         For every plane pair the offsets within ``radius`` with the largest ``|ρ|`` are kept,
@@ -170,7 +170,7 @@ class Support:
             raise ValueError(f"x must be (B, C, H, W) or (C, H, W), got shape {tuple(x.shape)}")
         if not isinstance(budget, int) or budget < 1:
             raise ValueError(f"budget must be a positive int, got {budget!r}")
-        B, C, H, W = x.shape
+        _, C, H, W = x.shape
         if H <= 2 * radius or W <= 2 * radius:
             raise ValueError(f"image {H}x{W} too small for radius {radius}")
         y = x.to(torch.float64)
@@ -199,18 +199,18 @@ class Support:
         return cls(offsets, C)
 
     # ------------------------------------------------------------------ subsets
-    def _filtered(self, keep) -> "Support":
+    def _filtered(self, keep) -> Support:
         return Support({k: [s for s in v if keep(s)] for k, v in self.offsets.items()}, self.planes)
 
-    def causal(self) -> "Support":
+    def causal(self) -> Support:
         """The causal part: offsets with ``s1 < 0`` or ``s1 == 0, s2 < 0`` (no ``(0, 0)`` terms)."""
         return self._filtered(is_causal)
 
-    def symmetric_half(self) -> "Support":
+    def symmetric_half(self) -> Support:
         """The symmetric-half representatives: ``s1 > 0`` or ``s1 == 0, s2 > 0``."""
         return self._filtered(in_half)
 
-    def diagonal(self) -> "Support":
+    def diagonal(self) -> Support:
         """Only the ``(i, i)`` pairs: independent planes."""
         return Support({k: v for k, v in self.offsets.items() if k[0] == k[1]}, self.planes)
 
@@ -245,7 +245,7 @@ class Support:
                 "offsets": {f"{i},{j}": [list(s) for s in v] for (i, j), v in self.offsets.items()}}
 
     @classmethod
-    def from_dict(cls, d: Mapping) -> "Support":
+    def from_dict(cls, d: Mapping) -> Support:
         try:
             offs = {tuple(int(t) for t in k.split(",")): [tuple(s) for s in v] for k, v in d["offsets"].items()}
             return cls(offs, int(d["planes"]))
@@ -256,7 +256,7 @@ class Support:
         return json.dumps(self.to_dict(), sort_keys=True)
 
     @classmethod
-    def from_json(cls, s: str) -> "Support":
+    def from_json(cls, s: str) -> Support:
         return cls.from_dict(json.loads(s))
 
     def __eq__(self, other: object) -> bool:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["builtin_texture", "TEXTURES"]
+__all__ = ["TEXTURES", "builtin_texture"]
 
 # name -> (loader in skimage.data, crop rows, crop cols): crops that hold only the material.
 TEXTURES = {

@@ -13,15 +13,26 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from typing import Any, Callable, ClassVar
+from collections.abc import Callable
+from typing import Any, ClassVar
 
 import torch
 from torch import nn
 
 from ..support import Support
 
-__all__ = ["UnstableModelError", "FactorParams", "FactorModel", "register", "factor_model",
-           "available_models", "params_from_state", "check_images", "check_size", "shrink_to_valid"]
+__all__ = [
+    "FactorModel",
+    "FactorParams",
+    "UnstableModelError",
+    "available_models",
+    "check_images",
+    "check_size",
+    "factor_model",
+    "params_from_state",
+    "register",
+    "shrink_to_valid",
+]
 
 
 class UnstableModelError(ValueError):
@@ -103,14 +114,14 @@ class FactorParams:
         """Move/cast every tensor (like ``Tensor.to``); returns new params."""
         return dataclasses.replace(self, **{k: v.to(*args, **kwargs) for k, v in self._tensor_fields().items()})
 
-    def select(self, b) -> "FactorParams":
+    def select(self, b) -> FactorParams:
         """Params of the batch entries ``b`` (int, slice or index tensor); keeps the batch dim."""
         if isinstance(b, int):
             b = slice(b, b + 1)
         return dataclasses.replace(self, **{k: v[b] for k, v in self._tensor_fields().items()})
 
     @classmethod
-    def cat(cls, items: list["FactorParams"]) -> "FactorParams":
+    def cat(cls, items: list[FactorParams]) -> FactorParams:
         """Concatenate params with the same support along the batch dimension."""
         if not items:
             raise ValueError("cat needs at least one params object")

@@ -26,12 +26,28 @@ import torch
 from torch import nn
 
 from ..support import Support
-from .base import (FactorParams, UnstableModelError, check_images, check_size, register,
-                   shrink_to_valid)
+from .base import (
+    FactorParams,
+    UnstableModelError,
+    check_images,
+    check_size,
+    register,
+    shrink_to_valid,
+)
 from .spectral import kl_basis, kl_forward, kl_inverse
 
-__all__ = ["SARParams", "SAREstimator", "SARSynthesizer", "sar_fit", "sar_synthesize",
-           "sar_transfer", "sar_filter", "sar_standard_errors", "sar_loglik", "correlations"]
+__all__ = [
+    "SAREstimator",
+    "SARParams",
+    "SARSynthesizer",
+    "correlations",
+    "sar_filter",
+    "sar_fit",
+    "sar_loglik",
+    "sar_standard_errors",
+    "sar_synthesize",
+    "sar_transfer",
+]
 
 # Natural textures are strongly low-pass: on an 800² lattice a 2D unit-root-like fit has
 # |det Λ| ~ ω² ≈ 1e-5 near DC and is still a valid field. Below 1e-7 it is treated as singular.
@@ -384,7 +400,6 @@ def _adjugate_polys(coef: torch.Tensor, support: Support) -> tuple[list[list[tor
     """
     K, R = _coef_kernel(coef.to(torch.float64), support)
     C = support.planes
-    n = 2 * R + 1
     L = -K
     L[:, range(C), range(C), R, R] += 1
     m = [[L[:, i, j] for j in range(C)] for i in range(C)]
@@ -590,7 +605,7 @@ def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int
     ``loglik (B,)`` and ``info``.
     """
     y = x.to(torch.float64)
-    B, C, H, W = y.shape
+    H, W = y.shape[-2:]
     eqs = _normal_equations(y, support, correlation)
     slices = _plane_slices(support)
     # Constant planes: C_ii(0), the variance, is (numerically) zero relative to the level.
@@ -676,7 +691,7 @@ def sar_standard_errors(x: torch.Tensor, params: SARParams) -> torch.Tensor:
         eqs = _normal_equations(y[b:b + 1], params.support)
         slices = _plane_slices(params.support)
 
-        def f(c):
+        def f(c, eqs=eqs, slices=slices):
             return -_loglik_terms(c.unsqueeze(0), params.support, (H, W), eqs, slices)[0].sum() * H * W
 
         hess = torch.autograd.functional.hessian(f, params.coef[b].to(torch.float64))

@@ -27,7 +27,7 @@ def kl_basis(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     mean = y.mean(dim=(-2, -1))
     z = (y - mean[..., None, None]).flatten(2)  # (B, C, N)
     cov = z @ z.transpose(1, 2) / z.shape[-1]
-    evals, evecs = torch.linalg.eigh(cov)
+    _, evecs = torch.linalg.eigh(cov)
     evecs = evecs.flip(-1)
     # Fix the sign so the basis is deterministic: largest-magnitude entry of each column positive.
     idx = evecs.abs().argmax(dim=1, keepdim=True)
