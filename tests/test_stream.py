@@ -70,7 +70,7 @@ def test_seeds_depend_on_base_seed_and_index():
 
 
 class PlainSAR(SARSynthesizer):
-    """A SARSynthesizer subclass: the stream calls it per sample (no DFT-domain fast path)."""
+    """A user-supplied synthesizer (a SARSynthesizer subclass): the stream calls it per sample."""
 
 
 def test_sample_equals_synthesizer_draw(sar_params):
@@ -88,7 +88,7 @@ def test_sample_equals_synthesizer_draw(sar_params):
         assert s["index"] == i and s["model"] == 0
         assert torch.isnan(s["directions"]).all()  # plain params: no directions
     assert len(picked) >= 2
-    # The default (fast) SAR path: another stream object with the same seed gives the same
+    # The default synthesizer: another stream object with the same seed gives the same
     # content; another seed a different one.
     ds = TextureStream(sar_params, size=SIZE, base_seed=7)
     again = TextureStream(sar_params, size=SIZE, base_seed=7)
@@ -98,8 +98,8 @@ def test_sample_equals_synthesizer_draw(sar_params):
 
 
 @pytest.mark.parametrize("size,spectral", [((12, 10), "3d"), ((9, 7), "3d"), ((8, 5), "pca2d")])
-def test_fast_sar_path_has_the_model_spectrum(size, spectral):
-    """DFT-domain noise: the empirical power spectrum of the samples is H·W·S_t (params.spectral_density),
+def test_sar_samples_have_the_model_spectrum(size, spectral):
+    """DFT-domain noise (SARSynthesizer's white_spectrum): the empirical power spectrum of the samples is H·W·S_t (params.spectral_density),
     in the interior and in the Hermitian-constrained columns 0 and W/2; the mean is exact (zero_mean)."""
     x = builtin_texture(size=32, dtype=torch.float64)
     p = SAREstimator(Support.nearest(3, planes=3), spectral=spectral, stabilize=True)(x)

@@ -13,12 +13,9 @@ The global index sequence ``0, 1, 2, …`` is split first by rank (``i ≡ rank 
 then within the rank by DataLoader worker, interleaved, so that the union over all ranks and
 workers is exactly the sequence, each index once.
 
-Synthesis reuses one synthesizer per model. For SAR params the stream keeps, per params
-entry, the synthesizer's spectral filter folded with the noise scaling, and draws the white
-noise directly in the DFT domain, so after the first sample of an entry a draw is the noise,
-one complex multiply per filter entry and one inverse FFT (see :class:`_SARSource`: the same
-law as :class:`~torchbtf.SARSynthesizer`'s fields). Other models call their synthesizer per
-sample. Samples are drawn one at a time: at 256² a batched FFT of several samples was
+Synthesis reuses one synthesizer per model, whose filter cache holds every params entry (for
+SAR: after the first sample of an entry a draw is the noise, drawn directly in the DFT
+domain, one complex multiply per filter entry and one inverse FFT). Samples are drawn one at a time: at 256² a batched FFT of several samples was
 measured slower per sample than single ones on the development CPU (the batch no longer fits
 the cache), and per-sample generators keep the content independent of batching.
 """
@@ -35,8 +32,6 @@ from torch import nn
 from torch.utils.data import IterableDataset, get_worker_info
 
 from ..models.base import _REGISTRY, FactorParams, check_size
-from ..models.sar import SARParams, SARSynthesizer
-from ..models.spectral import kl_inverse
 
 __all__ = ["TextureStream", "sample_seeds", "shard_indices"]
 
@@ -113,63 +108,6 @@ class _ParamsSource:
         b = int(torch.randint(len(self.entries), (1,), generator=pick)) if len(self.entries) > 1 else 0
         img = self.synthesizer(self.entries[b], size=size, generator=tex)[0]
         # Plain params carry no directions: NaN marks "not applicable" (documented).
-        return img, b, torch.full((4,), math.nan, dtype=torch.float64)
-
-
-class _SARSource(_ParamsSource):
-    """SAR params with a plain :class:`SARSynthesizer`: white noise drawn in the DFT domain.
-
-    ``irfft2`` only sees the Hermitian part of its input, so complex noise ``Z`` on the rfft
-    half grid, i.i.d. with ``E|Z|² = H W`` and the columns ``0`` and ``W/2`` scaled by ``√2``,
-    has after ``irfft2`` exactly the law of ``rfft2`` of real white noise; and since a real
-    model's filter satisfies ``F_{−t} = conj(F_t)``, filtering commutes with that projection.
-    So a sample is noise, one complex multiply per filter entry and one ``irfft2`` (no forward
-    FFT): the same SAR field in distribution as :class:`SARSynthesizer` (tests compare the
-    empirical spectrum with ``params.spectral_density``), at ~2/3 of the cost. The filter
-    (``synthesizer.filter``, with its stability check), the noise scaling and the
-    ``zero_mean`` DC drop are folded into one kernel per entry, built once.
-    """
-
-    def __init__(self, params: SARParams, synthesizer: SARSynthesizer | None):
-        # The stream keeps the kernels; a synthesizer of its own needs no second cache.
-        super().__init__(params, synthesizer if synthesizer is not None else SARSynthesizer(cache_size=0))
-        self._kernels: dict = {}
-
-    def _kernel(self, b: int, size: tuple[int, int]):
-        key = (b, size)
-        if key not in self._kernels:
-            H, W = size
-            F = self.synthesizer.filter(self.entries[b], size)[0]  # (C, C, H, Wr) or diagonal (C, H, Wr)
-            sc = torch.full((W // 2 + 1,), math.sqrt(H * W / 2), dtype=torch.float64)
-            sc[0] *= math.sqrt(2)
-            if W % 2 == 0:
-                sc[-1] *= math.sqrt(2)
-            G = F * sc.to(device=F.device, dtype=F.real.dtype)
-            if self.synthesizer.zero_mean:
-                G[..., 0, 0] = 0
-            # Full filters: one contiguous (C, H, Wr) slab per input plane j for addcmul_.
-            self._kernels[key] = G if G.dim() == 3 else tuple(G[:, j].contiguous() for j in range(G.shape[1]))
-        return self._kernels[key]
-
-    def draw(self, pick: torch.Generator, tex: torch.Generator, size, opts) -> tuple[torch.Tensor, int, torch.Tensor]:
-        b = int(torch.randint(len(self.entries), (1,), generator=pick)) if len(self.entries) > 1 else 0
-        p = self.entries[b]
-        G = self._kernel(b, size)
-        H, W = size
-        C = p.sigma2.shape[1]
-        real = (G if isinstance(G, torch.Tensor) else G[0]).real.dtype
-        z = torch.view_as_complex(torch.randn(C, H, W // 2 + 1, 2, generator=tex, dtype=real, device=self.device))
-        if isinstance(G, torch.Tensor):
-            y = G * z
-        else:
-            y = G[0] * z[0]
-            for j in range(1, C):
-                y.addcmul_(G[j], z[j])
-        img = torch.fft.irfft2(y, s=(H, W))
-        if p.basis is not None:
-            img = kl_inverse(img[None], p.mean, p.basis)[0]
-        else:
-            img = img + p.mean[0].to(img.dtype)[:, None, None]
         return img, b, torch.full((4,), math.nan, dtype=torch.float64)
 
 
@@ -298,11 +236,7 @@ class TextureStream(IterableDataset):
     @staticmethod
     def _source(m, directions, k: int):
         if _is_pair(m):
-            if isinstance(m[0], SARParams) and type(m[1]) is SARSynthesizer:
-                return _SARSource(m[0], m[1])
             return _ParamsSource(m[0], m[1])
-        if isinstance(m, SARParams):
-            return _SARSource(m, None)
         if isinstance(m, FactorParams):
             return _ParamsSource(m, None)
         if callable(getattr(m, "synthesize", None)) and callable(getattr(m, "cluster_of", None)):
