@@ -474,7 +474,8 @@ def _find(rows: list[dict[str, Any]], name: str) -> dict[str, Any] | None:
 
 
 def defaults_paragraph(rows: list[dict[str, Any]], query_size: int = 256,
-                       check: list[dict[str, Any]] | None = None) -> str:
+                       check: list[dict[str, Any]] | None = None,
+                       textures: dict[str, list[dict[str, Any]]] | None = None) -> str:
     """The "Defaults" paragraph: what the measured front says about the library defaults.
 
     A configuration is *clearly better* when its error is lower by more than twice the
@@ -526,26 +527,36 @@ def defaults_paragraph(rows: list[dict[str, Any]], query_size: int = 256,
               "support keeping the default. ")
     if specific:
         names = ", ".join(f"{r['config']} ({r['error']:.2f})" for r in sorted(specific, key=lambda r: r["error"]))
-        s += (f"Also better on this sample: {names}. levels and n_clusters depend on the sample more than the "
-              f"other knobs: a single-material synthetic BTF varies little across directions, measured materials "
-              f"need about 20 clusters (the paper), so n_clusters stays 20. ")
-        lv = [r for r in specific if "levels" in r.get("changes", ()) and "n_clusters" not in r.get("changes", ())]
-        c = _find(check, "default") if check else None
-        if lv and c is not None and math.isfinite(c["error"]):
-            top = min(lv, key=lambda r: r["error"])
-            ct = _find(check, top["config"])
-            others = ", ".join(f"{r['config']} {r['error']:.2f}" for r in check if math.isfinite(r["error"]))
-            s += (f"The pyramid is the surprise: **{top['config']}** scores {top['error']:.2f} here")
-            if ct is not None and math.isfinite(ct["error"]):
-                s += (f", and on the larger-sample check (128², structures 3× larger, table below) it again wins "
-                      f"with {ct['error']:.2f} ({others})" if ct["error"] <= c["error"] - _noise(ct, c) else
-                      f", but not on the larger-sample check ({others})")
-            s += (". These samples have no structure beyond a few tens of pixels and the spectrum distance weighs "
-                  "its 16 linear frequency rings equally (the coarse levels act on the lowest one or two), so the "
-                  "pyramid's purpose in the paper, large-scale structure of 800² measured samples, is not tested "
-                  "here: the numbers support `levels=1` for small, fine-grained samples, and the default should "
-                  "change only after a check on a measured BTF. ")
-    if best is not d and best is not pick and best not in tied:
+        s += f"Also better on this sample: {names}. "
+        if any("n_clusters" in r.get("changes", ()) for r in specific):
+            s += ("n_clusters stays 20 all the same: a single-material synthetic BTF varies little across "
+                  "directions, measured materials need about 20 clusters (the paper). ")
+    lv = [r for r in specific if "levels" in r.get("changes", ()) and "n_clusters" not in r.get("changes", ())]
+    lv_top = None
+    if lv:
+        top = min(lv, key=lambda r: r["error"])
+        # The rival of a levels change is the best levels-3 configuration (the general pick, if any).
+        rival = pick or d
+        wins = [f"{top['error']:.2f} against {rival['error']:.2f} ({rival['config']}) here"]
+        everywhere = True
+        for label, rows_c in (("the larger-sample check", check or []), *((t, rs) for t, rs in (textures or {}).items())):
+            ct, cr = _find(rows_c, top["config"]), _find(rows_c, rival["config"])
+            if ct is None or cr is None or not (math.isfinite(ct["error"]) and math.isfinite(cr["error"])):
+                continue
+            everywhere &= ct["error"] <= cr["error"] - _noise(ct, cr)
+            wins.append(f"{ct['error']:.2f} against {cr['error']:.2f} on {label}")
+        s += (f"The pyramid is the surprise: **{top['config']}** scores " + "; ".join(wins) + " (tables below). ")
+        if everywhere and len(wins) > 1:
+            lv_top = top
+            s += (f"So the numbers support the stronger change `BTFSAR({_constructor(top)})` (cheaper too: "
+                  f"{top['warm'] / d['warm']:.1f}× the synthesis time). Caveat: the spectrum distance weighs its 16 "
+                  f"linear frequency rings equally, so the lowest frequencies, where the coarse levels act, count "
+                  f"little, and no sample here has structure beyond a few tens of pixels; the pyramid is the paper's "
+                  f"means for large-scale structure of 800² measured samples: check `levels` on a measured BTF "
+                  f"before changing it. ")
+        else:
+            s += "It does not win on every sample, so levels=3 stays. "
+    if best is not d and best is not pick and best not in tied and best is not lv_top:
         s += (f"The lowest error, {best['error']:.2f} (**{best['config']}**), costs {_cost(best) / _cost(d):.1f}× "
               f"the default's run time and {best['warm'] / d['warm']:.1f}× its synthesis time. ")
     if cheaper:
@@ -597,7 +608,8 @@ def _constructor(r: dict[str, Any]) -> str:
 
 
 def report(rows: list[dict[str, Any]], floor: dict[str, float] | None, setting: Setting, extra: str = "",
-           check: tuple[list[dict[str, Any]], dict[str, float] | None, Setting] | None = None) -> str:
+           check: tuple[list[dict[str, Any]], dict[str, float] | None, Setting] | None = None,
+           textures: dict[str, list[dict[str, Any]]] | None = None) -> str:
     """The markdown report: setting, table, floor, the Defaults paragraph, the larger-sample check.
 
     ``check`` is ``(rows, floor, setting)`` of a second, smaller sweep (:data:`SCALE`).
@@ -631,7 +643,8 @@ def report(rows: list[dict[str, Any]], floor: dict[str, float] | None, setting: 
     if extra:
         head += ["", extra]
     head += ["", "![run time against error](pareto.png)", "",
-             defaults_paragraph(rows, setting.query_size, check[0] if check else None), "", knob_summary(rows)]
+             defaults_paragraph(rows, setting.query_size, check[0] if check else None, textures), "",
+             knob_summary(rows)]
     if check is not None:
         c_rows, c_floor, c_set = check
         n = int(sum(c_set.counts))
@@ -644,7 +657,63 @@ def report(rows: list[dict[str, Any]], floor: dict[str, float] | None, setting: 
         if c_floor is not None:
             head += ["", (f"floor: error {c_floor['error']:.3f} (spectrum {c_floor['spectrum_db']:.3f} dB, ΔE "
                          f"{c_floor['delta_e']:.3f}).")]
+    if textures:
+        head += ["", "## Photographed-texture check", "",
+                 ("A `MultiscaleModel` (SAR, least squares, stabilize) fitted to each photograph and synthesized at "
+                  "its size, 4 draws; error = spectrum distance + ΔE of `metrics.texture_distance` against the "
+                  "photograph, ± its standard error."), "", texture_table(textures)]
     return "\n".join(head) + "\n"
+
+
+TEXTURE_CONFIGS = [("default", 3, 3), ("support 10", 3, 10), ("levels 1", 1, 3), ("levels 1 + support 10", 1, 10),
+                   ("levels 2 + support 10", 2, 10), ("levels 4 + support 10", 4, 10)]
+
+
+def texture_check(draws: int = 4) -> dict[str, list[dict[str, Any]]]:
+    """Pyramid levels × support on two photographed textures, a :class:`MultiscaleModel` alone.
+
+    No BTF and no segmentation: each texture is fitted as it is (SAR, least squares,
+    ``stabilize=True`` as in ``BTFSAR``) and synthesized at its own size ``draws`` times;
+    :func:`metrics.texture_distance` against the photograph. The textures: scikit-image's wood
+    crop (390×110, no tiling) and ``benchmarks/table1.py``'s gravel/grass/brick mix at 256².
+    Returns ``{texture: rows}``, rows with the keys of :func:`evaluate` used by the report.
+    """
+    from table1 import training_image
+
+    from torchbtf.textures import builtin_texture
+
+    textures = {"the wood photo (390×110)": builtin_texture(), "the gravel/grass/brick photo (256²)": training_image(256)}
+    out = {}
+    for label, x in textures.items():
+        rows = []
+        for name, levels, n in TEXTURE_CONFIGS:
+            ms = MultiscaleModel(levels, "sar", support=Support.nearest(n, planes=3, kind="half"), stabilize=True)
+            params, t_fit = _timed(partial(ms.fit, x))
+            vals = []
+            for k in range(draws):
+                y = ms.sample(params, tuple(x.shape[-2:]), generator=torch.Generator().manual_seed(k)).clamp(0, 1)
+                t = metrics.texture_distance(x, y)
+                vals.append([float(t[m]) for m in ("spectrum_db", "histogram_w1", "delta_e")])
+            per = [v[0] + v[2] for v in vals]
+            mean = [statistics.fmean(c) for c in zip(*vals)]
+            rows.append({"config": name, "changes": [c for c, on in (("levels", levels != 3), ("support", n != 3)) if on],
+                         "fit": t_fit, "spectrum_db": mean[0], "histogram_w1": mean[1], "delta_e": mean[2],
+                         "error": statistics.fmean(per), "se": statistics.stdev(per) / math.sqrt(len(per))})
+        out[label] = rows
+    return out
+
+
+def texture_table(textures: dict[str, list[dict[str, Any]]]) -> str:
+    """Markdown: one row per configuration, error ± se per texture."""
+    names = [c[0] for c in TEXTURE_CONFIGS]
+    cells = []
+    for name in names:
+        row = [name]
+        for rows in textures.values():
+            r = _find(rows, name)
+            row.append(f"{r['error']:.3f} ± {r['se']:.3f} ({r['spectrum_db']:.2f} dB, ΔE {r['delta_e']:.2f})")
+        cells.append(row)
+    return table(cells, ["config (MultiscaleModel, SAR)", *textures])
 
 
 def ubo81_row(size: int = 64) -> str:
@@ -700,7 +769,8 @@ def main(argv=None) -> int:
     if not (args.quick or args.skip_check):
         print(f"\nlarger-sample check ({SCALE.size}², structures {SCALE.cell_size:g} px):")
         check = (*sweep(scale_configs(), SCALE), SCALE)
-    text = report(rows, floor, setting, extra, check)
+    textures = None if args.quick or args.skip_check else texture_check()
+    text = report(rows, floor, setting, extra, check, textures)
     print("\n" + text)
     if png:
         print(f"plot: {plot(rows, floor, png)}")
