@@ -13,7 +13,6 @@ import csv
 import io
 from pathlib import Path
 
-import torch
 from tqdm.auto import tqdm
 
 from torchbtf import BTFSAR, TextureStream
