@@ -437,9 +437,9 @@ def plot(rows: list[dict[str, Any]], floor: dict[str, float] | None, path: str |
                         fontweight="bold" if r[key] else "normal", zorder=5)
         if floor is not None:
             ax.axhline(floor["error"], color="grey", ls="--", lw=0.8)
-            ax.annotate("floor: two realisations of the material", (0.01, floor["error"]),
-                        xycoords=("axes fraction", "data"), textcoords="offset points", xytext=(0, 3), fontsize=7,
-                        color="grey")
+            ax.annotate("floor: two realisations of the material", (0.99, floor["error"]),
+                        xycoords=("axes fraction", "data"), textcoords="offset points", xytext=(0, -10), fontsize=7,
+                        color="grey", ha="right")
         ax.set_xscale("log")
         plain = FuncFormatter(lambda v, _: f"{v:g}")  # 0.3, 2, 40 rather than 3×10⁻¹
         ax.xaxis.set_major_formatter(plain)

@@ -95,3 +95,32 @@ def test_defaults_paragraph_recommends_a_dominating_config(pareto):
     assert "support keeping the default" in pareto.defaults_paragraph(rows)
     rows[1]["error"], rows[1]["fit"] = 2.0, 2.0  # better, but twice the cost: not at a comparable cost
     assert "support keeping the default" in pareto.defaults_paragraph(rows)
+
+
+def test_levels_change_needs_every_check(pareto):
+    base = {"group": "g", "cold": 0.01, "warm": 0.01, "spectrum_db": 1.0, "histogram_w1": 1.0, "bytes": 1e4,
+            "front": False, "syn_front": False, "se": 0.01, "fit": 1.0, "delta_e": 1.0}
+    rows = [dict(base, config="default", changes=[], error=3.0),
+            dict(base, config="support 10", changes=["support"], error=2.5),
+            dict(base, config="levels 1 + support 10", changes=["levels", "support"], error=1.5)]
+    check = [dict(r) for r in rows]
+    photo = [dict(rows[0]), dict(rows[1], error=2.0), dict(rows[2], error=1.0)]
+    text = pareto.defaults_paragraph(rows, check=check, textures={"a photo": photo})
+    assert "`BTFSAR(support=Support.nearest(10, planes=3, kind='half'))`" in text
+    assert "1.00 against 2.00 on a photo" in text
+    assert "`BTFSAR(levels=1, support=Support.nearest(10, planes=3, kind='half'))`" in text
+    photo[2]["error"] = 2.2  # loses to levels 3 + support 10 on the photo: levels stay
+    text = pareto.defaults_paragraph(rows, check=check, textures={"a photo": photo})
+    assert "levels=3 stays" in text and "BTFSAR(levels=1" not in text
+
+
+def test_texture_check_numbers(pareto):
+    tex = pareto.texture_check(draws=2)
+    assert len(tex) == 2
+    for rows in tex.values():
+        assert [r["config"] for r in rows] == [c[0] for c in pareto.TEXTURE_CONFIGS]
+        for r in rows:
+            assert 0.05 < r["error"] < 30 and math.isfinite(r["se"]) and r["se"] >= 0
+            assert r["error"] == pytest.approx(r["spectrum_db"] + r["delta_e"], rel=1e-9)
+    header = pareto.texture_table(tex).splitlines()[0]
+    assert all(label in header for label in tex)

@@ -37,6 +37,8 @@ import torch
 import torch.nn.functional as F
 from kornia.color import linear_rgb_to_rgb, rgb_to_lab
 
+from .data.btf import to_float
+
 __all__ = [
     "LAB_RANGES",
     "Segmentation",
@@ -220,9 +222,17 @@ def _grid_and_batches(
         num_v, num_l = int(source.shape[0]), int(source.shape[1])
 
         def btf_iter() -> Iterator[tuple[torch.Tensor, torch.Tensor]]:
-            # linear=False: values as encoded (sRGB in [0, 1], or linear for HDR BTFs).
-            for v_idx, l_idx, imgs in source.batches(batch_size=batch_size, linear=False):
-                yield v_idx.to(torch.long) * num_l + l_idx.to(torch.long), imgs[..., ::stride, ::stride]
+            # Values as encoded (sRGB in [0, 1], or linear for HDR BTFs). Subsample the stored
+            # (e.g. uint8) pixels before decoding them: the decode is most of the read cost.
+            if not hasattr(source, "read_stored"):
+                for v_idx, l_idx, imgs in source.batches(batch_size=batch_size, linear=False):
+                    yield v_idx.to(torch.long) * num_l + l_idx.to(torch.long), imgs[..., ::stride, ::stride]
+                return
+            n = num_v * num_l
+            for start in range(0, n, batch_size):
+                k = torch.arange(start, min(start + batch_size, n))
+                raw = source.read_stored(k // num_l, k % num_l)[..., ::stride, ::stride]
+                yield k, to_float(raw, btf_encoding, linear=False)
 
         return (num_v, num_l), btf_encoding == "linear", btf_iter()
     if not isinstance(source, torch.Tensor):
@@ -410,7 +420,7 @@ def segment(
     batch_size: int = 256,
     encoding: str | None = None,
     generator: torch.Generator | None = None,
-    max_pixels: int | None = 16384,
+    max_pixels: int | None = 4096,
 ) -> Segmentation:
     """Segment the illumination/view space of a BTF by K-means on Lab cumulative histograms.
 
@@ -451,10 +461,10 @@ def segment(
         Source of the K-means random state; equal generator states give equal results.
     max_pixels : int or None
         Histograms of images with more pixels are computed on a regular subsample (every
-        ``s``-th row and column, ``s = ceil(sqrt(H W / max_pixels))``; default 16384, i.e.
-        stride 2 for 256², 7 for 800²): the features are distributions, which a regular
-        sample of ~16k pixels estimates to well under a histogram bin, at a fraction of the
-        Lab conversion cost. None uses every pixel.
+        ``s``-th row and column, ``s = ceil(sqrt(H W / max_pixels))``; default 4096, i.e.
+        stride 4 for 256², 13 for 800²): the features are distributions, which a regular
+        sample of ~4k pixels estimates to within ~0.01 per cumulative fraction (the test
+        bounds the deviation), at a fraction of the Lab conversion cost. None uses every pixel.
 
     Returns
     -------
