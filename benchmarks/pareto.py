@@ -1,7 +1,8 @@
 """Run time against error of the BTF-SAR pipeline: which knobs are worth their cost.
 
 One-factor-at-a-time sweeps around the library defaults (``BTFSAR(n_clusters=20, levels=3,
-factor="sar", estimator="ls")``, support "3 neighbours" = ``Support.nearest(3, kind="half")``,
+factor="sar", estimator="ls")``, SAR support ``Support.nearest(10, kind="half")`` (chosen by
+an earlier run of this script over the paper's "3 neighbours", ``support 3``),
 ``bins=32``, float32, one thread) plus a few combined points, on synthetic BTFs
 (:func:`torchbtf.data.synthetic_btf`, toroidal, so ``periodic=True``).
 
@@ -158,7 +159,7 @@ def full_configs() -> list[Config]:
     cfgs += [Config("ml", "estimator", {"estimator": "ml"}),
              Config("ls full-1", "estimator", {"support": full1}),
              Config("ml full-1", "estimator", {"estimator": "ml", "support": full1})]
-    cfgs += [Config(f"support {n}", "support", {"support": half(n)}) for n in (1, 2, 4, 6, 10, 16)]
+    cfgs += [Config(f"support {n}", "support", {"support": half(n)}) for n in (1, 2, 3, 4, 6, 10, 16)]
     cfgs += [Config(f"levels {n}", "levels", {"levels": n}) for n in (1, 2, 4)]
     cfgs += [Config(f"clusters {n}", "clusters", {"n_clusters": n}) for n in (5, 10, 40, 80)]
     cfgs += [Config(f"bins {n}", "bins", {"bins": n}) for n in (8, 16, 64)]
@@ -181,7 +182,7 @@ def full_configs() -> list[Config]:
 def scale_configs() -> list[Config]:
     """The few configurations re-measured on :data:`SCALE`."""
     return [Config("default", "default"),
-            Config("support 10", "support", {"support": ("nearest", 10, "half")}),
+            Config("support 3 (paper)", "support", {"support": ("nearest", 3, "half")}),
             Config("levels 1", "levels", {"levels": 1}),
             Config("levels 1 + support 10", "combined", {"levels": 1, "support": ("nearest", 10, "half")}),
             Config("levels 2 + support 10", "combined", {"levels": 2, "support": ("nearest", 10, "half")})]
@@ -459,6 +460,7 @@ def plot(rows: list[dict[str, Any]], floor: dict[str, float] | None, path: str |
     os.close(fd)
     try:
         fig.savefig(tmp, dpi=120)
+        _readable(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -571,8 +573,13 @@ def defaults_paragraph(rows: list[dict[str, Any]], query_size: int = 256,
               f"the synthesis time and a {f64['bytes'] / d['bytes']:.1f}× larger model, so "
               f"{'float32 stays' if diff > -_noise(f64, d) else 'float64 is worth considering'}. ")
     if thr is not None and math.isfinite(thr["error"]):
-        s += (f"Two threads take {thr['fit'] / d['fit']:.2f}× the fit time and {thr['warm'] / d['warm']:.2f}× the "
-              f"synthesis time of one on this 2-core machine, so one thread stays the benchmark default.")
+        rf, rw = thr["fit"] / d["fit"], thr["warm"] / d["warm"]
+        s += f"Two threads take {rf:.2f}× the fit time and {rw:.2f}× the synthesis time of one on this 2-core machine"
+        if rf < 0.95 and rw < 0.95:
+            s += (" (the error is the same): a modest gain on an idle machine, lost when other jobs share the cores; "
+                  "`BTFSAR` has no thread knob and should not get one, `torch.set_num_threads` is the caller's.")
+        else:
+            s += ", so one thread stays the benchmark default."
     return "## Defaults\n\n" + s.strip()
 
 
@@ -626,7 +633,7 @@ def report(rows: list[dict[str, Any]], floor: dict[str, float] | None, setting: 
         f"optimal in cost, ☆ in warm synthesis time (bold error: ★)."),
         "",
         ("Names: `support n` = `Support.nearest(n, planes=3, kind=\"half\")`, n spatial offsets per plane pair "
-         "(default 3, the paper's \"3 neighbours\"; 6 = the 12-neighbour order-3 neighbourhood's half); `full-1` = "
+         "(default 10; 3 is the paper's \"3 neighbours\"; 6 = the 12-neighbour order-3 neighbourhood's half); `full-1` = "
          "`Support.hierarchical(1, planes=3, kind=\"full\")` (the 4 nearest, non-causal); `causal-6` = "
          "`Support.nearest(6, planes=3, kind=\"causal\")`; `ml` = `estimator=\"ml\"`; every other name is the "
          "`BTFSAR` argument it changes. model = bytes of the saved model file."),
@@ -665,8 +672,8 @@ def report(rows: list[dict[str, Any]], floor: dict[str, float] | None, setting: 
     return "\n".join(head) + "\n"
 
 
-TEXTURE_CONFIGS = [("default", 3, 3), ("support 10", 3, 10), ("levels 1", 1, 3), ("levels 1 + support 10", 1, 10),
-                   ("levels 2 + support 10", 2, 10), ("levels 4 + support 10", 4, 10)]
+TEXTURE_CONFIGS = [("support 3 (paper)", 3, 3), ("support 10 (default)", 3, 10), ("levels 1", 1, 3),
+                   ("levels 1 + support 10", 1, 10), ("levels 2 + support 10", 2, 10), ("levels 4 + support 10", 4, 10)]
 
 
 def texture_check(draws: int = 4) -> dict[str, list[dict[str, Any]]]:
@@ -733,12 +740,20 @@ def ubo81_row(size: int = 64) -> str:
             f"(not on the same pairs as the table).")
 
 
+def _readable(tmp: str) -> None:
+    """Give a temp file the permissions of a normally created one (mkstemp makes it 0600)."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+
+
 def _write_text(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as f:
             f.write(text)
+        _readable(tmp)
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

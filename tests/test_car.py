@@ -277,3 +277,19 @@ def test_prior_matrix_and_beta0():
     assert float(big.coef.abs().max()) < 1e-3 < float(a.coef.abs().max())
     with pytest.raises(ValueError, match="prior V0"):
         CAREstimator(sup, prior=torch.eye(5, dtype=F64))(x)
+
+
+def test_stabilized_fit_is_accepted_by_the_synthesizer_after_float32_rounding():
+    """Regression: a stabilized coarse level (8x8, shrunk) used to sit at spectral radius ~1 - 1e-7,
+    which float32 storage pushed over the synthesizer's limit. Stabilization now keeps a margin."""
+    from torchbtf import MultiscaleModel
+    from torchbtf.data import sampling, synthetic_btf
+
+    btf, _ = synthetic_btf(sampling=sampling.hemisphere([0, 30, 60], [1, 6, 8]), size=64, seed=0)
+    x = btf.get(0, 3, linear=False)[None]
+    m = MultiscaleModel(levels=4, factor="car", support=Support.nearest(6, planes=3, kind="causal"), stabilize=True)
+    p = m.fit(x)
+    assert float(p.levels[-1].shrink) < 1.0
+    assert float(p.levels[-1].stability()["spectral_radius"]) < 0.999 + 1e-6
+    y = m.sample(p, (64, 64), generator=torch.Generator().manual_seed(0))
+    assert y.shape == (1, 3, 64, 64) and torch.isfinite(y).all()

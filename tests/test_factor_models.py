@@ -102,10 +102,12 @@ def test_wrong_params_type(name):
         fm.sample(p, (8, 8))
 
 
-def test_supports_by_default_are_the_papers_three_neighbours():
+def test_default_supports():
+    # CAR and GMRF: the paper's "3 neighbours"; SAR: 10 one-sided offsets per plane pair, the
+    # choice of benchmarks/pareto.py (docs/pareto.md).
     x = _image(B=1, seed=8)
     fit = {name: factor_model(name, **MODELS[name]).fit(x) for name in MODELS}
-    assert fit["sar"].support == Support.nearest(3, planes=3, kind="half")
+    assert fit["sar"].support == Support.nearest(10, planes=3, kind="half")
     assert fit["car"].support == Support.nearest(3, planes=3, kind="causal")
     assert fit["gmrf"].support == Support.nearest(3, planes=3, kind="half").diagonal()
     assert fit["car"].support.spatial_offsets() == [(-1, 0), (0, -1), (-1, -1)]

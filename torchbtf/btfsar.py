@@ -59,7 +59,8 @@ class BTFSAR:
     factor : {"sar", "car", "gmrf"}
         The factor model of every level.
     support : Support, optional
-        The factor models' neighbourhood; default the model's own default ("3 neighbours").
+        The factor models' neighbourhood; default each model's own default (SAR: 10 one-sided
+        offsets per plane pair, chosen from ``benchmarks/pareto.py``; CAR/GMRF: "3 neighbours").
     estimator : {"ls", "ml"}
         SAR estimation method (ignored by CAR/GMRF).
     spectral : {"3d", "pca2d"}, optional

@@ -126,7 +126,7 @@ def demo(out: str | Path = "demo_out", quick: bool = False, seed: int = 0) -> st
 
     # 1. wood: multiscale SAR, synthesized at 1024²
     wood = builtin_texture("wood")
-    ms = MultiscaleModel(levels=3, factor="sar", stabilize=True)
+    ms = MultiscaleModel(levels=3, factor="sar", stabilize=True)  # default support: 10 offsets per pair
     t = time.perf_counter()
     wp = ms.fit(wood)
     t_fit = time.perf_counter() - t
@@ -138,7 +138,8 @@ def demo(out: str | Path = "demo_out", quick: bool = False, seed: int = 0) -> st
     save_texture(out / f"wood_sar_{big}.png", syn)
     lines += [f"## 1. SAR on a real texture (wood crop of skimage coffee, {wood.shape[-2]}x{wood.shape[-1]})",
               (f"3-level Laplacian pyramid, one 3D SAR per level, support {wp.levels[0].support.num_terms} terms "
-              "(\"3 neighbours\" per plane pair + cross-plane terms), least squares"),
+               f"({len(wp.levels[0].support.offsets[(0, 0)])} one-sided offsets per plane pair + triangular "
+               "colour coupling), least squares (= exact ML on a one-sided support)"),
               f"fit: {t_fit * 1e3:.1f} ms; synthesis {big}x{big}: {t_syn * 1e3:.1f} ms",
               f"-> {out / 'wood_training.png'}, {out / f'wood_sar_{big}.png'}"]
     for k, p in enumerate(wp.levels):

@@ -239,14 +239,19 @@ def _validity(coef: torch.Tensor, support: Support, size=CHECK_GRID) -> tuple[to
     return _det_grid(coef, support, size)(1.0), _spectral_radius(coef, support)
 
 
+RADIUS_MARGIN = 0.999
+
+
 def _measure_fn(coef: torch.Tensor, support: Support):
     """``c ↦`` validity number of the shrunk model for :func:`shrink_to_valid`: ``min |det|``
-    on the check grid, or −1 where the recursion diverges (spectral radius ≥ 1)."""
+    on the check grid, or −1 where the recursion is not safely stable (spectral radius ≥
+    ``RADIUS_MARGIN``: a margin below 1, so that float32 rounding of the stored coefficients
+    cannot push a stabilized fit over the synthesizer's limit of 1)."""
     det = _det_grid(coef, support)
 
     def measure(c: float) -> torch.Tensor:
         d = det(c)
-        return torch.where(_spectral_radius(coef * c, support) < 1.0, d, torch.full_like(d, -1.0))
+        return torch.where(_spectral_radius(coef * c, support) < RADIUS_MARGIN, d, torch.full_like(d, -1.0))
     return measure
 
 

@@ -53,6 +53,7 @@ __all__ = [
 # |det Λ| ~ ω² ≈ 1e-5 near DC and is still a valid field. Below 1e-7 it is treated as singular.
 DEFAULT_TOL = 1e-7
 CHECK_GRID = (64, 64)
+DEFAULT_SUPPORT_SIZE = 10  # offsets per plane pair of the default support (docs/pareto.md)
 
 
 # ---------------------------------------------------------------------------- params
@@ -705,7 +706,11 @@ class SAREstimator(nn.Module):
     Parameters
     ----------
     support : Support, optional
-        Default: ``Support.nearest(3, planes=C, kind="half")`` (the paper's "3 neighbours").
+        Default: ``Support.nearest(10, planes=C, kind="half")``: 10 one-sided offsets per plane
+        pair (LS is then exact ML). Chosen from the run-time/error front of
+        ``benchmarks/pareto.py`` (docs/pareto.md): lower texture error than the paper's "3
+        neighbours" (``Support.nearest(3)``, the Table 1 setting) on every sample measured, at
+        the same fit and synthesis cost.
     method : {"ls", "ml"}
         Least squares (paper eq. 9) or exact maximum likelihood on the torus.
     spectral : {"3d", "pca2d"}
@@ -752,7 +757,7 @@ class SAREstimator(nn.Module):
         self.max_variance_ratio = float(max_variance_ratio)
 
     def _support_for(self, C: int) -> Support:
-        sup = self.support or Support.nearest(3, planes=C, kind="half")
+        sup = self.support or Support.nearest(DEFAULT_SUPPORT_SIZE, planes=C, kind="half")
         if sup.planes != C:
             raise ValueError(f"support is for {sup.planes} planes but the images have {C} channels")
         return sup.diagonal() if self.spectral == "pca2d" else sup
