@@ -496,7 +496,7 @@ def defaults_paragraph(rows: list[dict[str, Any]], query_size: int = 256,
                and r not in better]
     best = min(ok + [d], key=lambda r: r["error"])
     s = (f"The current default (`BTFSAR()`: n_clusters=20, levels=3, factor=\"sar\", estimator=\"ls\", "
-         f"\"3 neighbours\", bins=32, float32, 1 thread) fits this BTF in {d['fit']:.2f} s and synthesizes a "
+         f"SAR support nearest(10), bins=32, float32, 1 thread) fits this BTF in {d['fit']:.2f} s and synthesizes a "
          f"{query_size}² query in {d['warm'] * 1e3:.0f} ms ({d['cold'] * 1e3:.0f} ms with cold filter caches) at "
          f"error {d['error']:.2f} ± {d['se']:.2f} (spectrum {d['spectrum_db']:.2f} dB + ΔE {d['delta_e']:.2f}); it "
          f"is {'on' if d['front'] else 'off'} the Pareto front of run time against error. ")
