@@ -112,3 +112,17 @@ def test_default_supports():
     assert fit["gmrf"].support == Support.nearest(3, planes=3, kind="half").diagonal()
     assert fit["car"].support.spatial_offsets() == [(-1, 0), (0, -1), (-1, -1)]
     assert fit["gmrf"].support.spatial_offsets() == [(0, 1), (1, 0), (1, -1)]
+
+
+@pytest.mark.parametrize("name", ["sar", "car", "gmrf"])
+def test_one_constant_plane_rule_for_every_model(name):
+    """Constant = variation below the input dtype's resolution (models.base.check_texture), the
+    same for SAR, CAR and GMRF: contrast 1e-9 is texture in float64, a 1e-9 ripple on a float32
+    0.5 is rounded away (constant)."""
+    g = torch.Generator().manual_seed(0)
+    noise = torch.rand(1, 3, 24, 24, generator=g, dtype=torch.float64)
+    fm = factor_model(name, stabilize=True)
+    p = fm.fit(0.5 + 1e-9 * noise)
+    assert torch.isfinite(p.coef).all()
+    with pytest.raises(ValueError, match="constant"):
+        fm.fit((0.5 + 1e-9 * noise).float())

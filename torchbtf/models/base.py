@@ -28,6 +28,7 @@ __all__ = [
     "available_models",
     "check_images",
     "check_size",
+    "check_texture",
     "factor_model",
     "params_from_state",
     "register",
@@ -61,6 +62,25 @@ def check_images(x: torch.Tensor, name: str = "x", min_size: int = 4) -> torch.T
         bad = int((~torch.isfinite(x)).sum())
         raise ValueError(f"{name} contains {bad} NaN/Inf values")
     return x
+
+
+def check_texture(var: torch.Tensor, mean: torch.Tensor, dtype: torch.dtype, what: str = "plane") -> None:
+    """Raise ``ValueError`` for constant planes: nothing for a random field to model.
+
+    A plane is constant when its standard deviation is below the resolution of the input's
+    dtype at its level (``std <= 4·eps·sqrt(mean² + var)``): variation below the rounding of
+    the input is not texture. The same rule for every model.
+
+    Shape:
+        ``var``, ``mean``: ``(B, C)``.
+    """
+    eps = torch.finfo(dtype if dtype.is_floating_point else torch.float64).eps
+    v, m = var.to(torch.float64), mean.to(torch.float64)
+    flat = v <= (4 * eps) ** 2 * (m * m + v)
+    if flat.any():
+        b, c = flat.nonzero()[0].tolist()
+        raise ValueError(f"image {b} {what} {c} is constant (variance {float(v[b, c]):.3g}): "
+                         "a random-field model needs texture")
 
 
 def check_size(size) -> tuple[int, int]:

@@ -27,6 +27,7 @@ from .base import (
     UnstableModelError,
     check_images,
     check_size,
+    check_texture,
     register,
     shrink_to_valid,
 )
@@ -255,7 +256,8 @@ def _measure_fn(coef: torch.Tensor, support: Support):
     return measure
 
 
-def _check_texture(G: torch.Tensor, n: int, mean: torch.Tensor, basis: torch.Tensor | None) -> None:
+def _check_texture(G: torch.Tensor, n: int, mean: torch.Tensor, basis: torch.Tensor | None,
+                   dtype: torch.dtype) -> None:
     """Raise ValueError for a constant plane (variance 0 up to rounding): nothing to model.
 
     The plane variances come for free from the diagonal of the Gram matrix (the first C
@@ -265,12 +267,7 @@ def _check_texture(G: torch.Tensor, n: int, mean: torch.Tensor, basis: torch.Ten
     var = torch.diagonal(G, dim1=1, dim2=2)[:, :C] / n
     if basis is not None:  # back to the colour planes: var_i = Σ_k U_ik² var_k
         var = torch.einsum("bik,bk->bi", basis.to(torch.float64) ** 2, var)
-    m = mean.to(torch.float64)
-    flat = var <= 1e-10 * (m * m + var)
-    if flat.any():
-        b, c = flat.nonzero()[0].tolist()
-        raise ValueError(f"image {b} plane {c} is constant (variance {float(var[b, c]):.3g}): "
-                         "a random-field model needs texture")
+    check_texture(var, mean, dtype)
 
 
 # ---------------------------------------------------------------------------- params
@@ -555,7 +552,7 @@ class CAREstimator(nn.Module):
         else:
             mean, basis = x.mean(dim=(-2, -1), dtype=torch.float64), None
         G, n = car_gram(x, support, mean, basis)
-        _check_texture(G, n, mean, basis)
+        _check_texture(G, n, mean, basis, x.dtype)
         fit = _fit_from_gram(G, n, support, self.prior, self.beta0)
         coef, cov = fit["coef"], fit["noise_cov"]
         if self.spectral == "pca2d":

@@ -34,6 +34,7 @@ from .base import (
     UnstableModelError,
     check_images,
     check_size,
+    check_texture,
     register,
     shrink_to_valid,
 )
@@ -89,19 +90,14 @@ def gmrf_denominator(coef: torch.Tensor, support: Support, size, real_half: bool
     return 1.0 - 2.0 * phi
 
 
-def _check_texture(G: torch.Tensor, n: int, mean: torch.Tensor, basis: torch.Tensor) -> None:
+def _check_texture(G: torch.Tensor, n: int, mean: torch.Tensor, basis: torch.Tensor, dtype: torch.dtype) -> None:
     """Raise ValueError for a constant plane (variance 0 up to rounding): nothing to model.
 
     The KL-plane variances are ``G[..., 0, 0] / n``; the colour-plane variances follow as
     ``var_i = Σ_k U_ik² var_k``.
     """
     var = torch.einsum("bik,bk->bi", basis.to(torch.float64) ** 2, G[:, :, 0, 0] / n)
-    m = mean.to(torch.float64)
-    flat = var <= 1e-10 * (m * m + var)
-    if flat.any():
-        b, c = flat.nonzero()[0].tolist()
-        raise ValueError(f"image {b} plane {c} is constant (variance {float(var[b, c]):.3g}): "
-                         "a random-field model needs texture")
+    check_texture(var, mean, dtype)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -329,7 +325,7 @@ class GMRFEstimator(nn.Module):
         x = check_images(x, min_size=2 * support.radius + 2)
         mean, basis = kl_basis(x)
         G, offs, n = _gram(x, support, mean, basis)
-        _check_texture(G, n, mean, basis)
+        _check_texture(G, n, mean, basis, x.dtype)
         fit = _fit_from_gram(G, offs, n, support)
         coef, sigma2 = fit["coef"], fit["sigma2"]
         if (sigma2 <= 0).any():

@@ -31,6 +31,7 @@ from .base import (
     UnstableModelError,
     check_images,
     check_size,
+    check_texture,
     register,
     shrink_to_valid,
 )
@@ -599,7 +600,8 @@ def _loglik_terms(coef: torch.Tensor, support: Support, size: tuple[int, int], e
 
 
 def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int = 100,
-            correlation: str = "auto", scale: torch.Tensor | None = None) -> dict[str, Any]:
+            correlation: str = "auto", mean: torch.Tensor | None = None,
+            dtype: torch.dtype | None = None) -> dict[str, Any]:
     """Fit SAR coefficients to zero-mean planes ``x`` (functional core of :class:`SAREstimator`).
 
     Returns a dict with ``coef (B, T)``, ``sigma2 (B, C)`` (float64) and, for ``"ml"``,
@@ -609,14 +611,9 @@ def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int
     H, W = y.shape[-2:]
     eqs = _normal_equations(y, support, correlation)
     slices = _plane_slices(support)
-    # Constant planes: C_ii(0), the variance, is (numerically) zero relative to the level.
+    # Constant planes: C_ii(0), the variance, is below the input's resolution at its level.
     var = torch.stack([c0 for _, _, c0 in eqs], 1)
-    ref = var.sqrt() + (scale.to(var) if scale is not None else 0)
-    flat = var <= (1e-12 * ref.clamp_min(1e-300)) ** 2
-    if flat.any():
-        b, c = flat.nonzero()[0].tolist()
-        raise ValueError(f"image {b} plane {c} is constant (variance {float(var[b, c]):.3g}): "
-                         "a random-field model needs texture")
+    check_texture(var, mean if mean is not None else torch.zeros_like(var), dtype or x.dtype)
     coefs = []
     for i, (G, h, c0) in enumerate(eqs):
         try:
@@ -774,7 +771,9 @@ class SAREstimator(nn.Module):
         else:
             mean, basis = mu, None
             z = y - mean[..., None, None]
-        fit = sar_fit(z, support, self.method, self.max_iter, self.correlation, scale=mu.abs())
+        # Decorrelated (pca2d) planes have level 0: compare them with the colour level instead.
+        level = mu if basis is None else mu.norm(dim=1, keepdim=True).expand_as(mu)
+        fit = sar_fit(z, support, self.method, self.max_iter, self.correlation, mean=level, dtype=x.dtype)
         coef, sigma2 = fit["coef"], fit["sigma2"]
         shrink = torch.ones(coef.shape[0], dtype=torch.float64, device=coef.device)
 
