@@ -98,3 +98,19 @@ def test_atomic_open_cleans_up_on_error(tmp_path):
         raise RuntimeError("boom")
     assert os.listdir(tmp_path) == []
     np.testing.assert_equal(os.path.exists(p), False)
+
+
+def test_atomic_writes_get_the_usual_file_mode(tmp_path):
+    """mkstemp makes 0600 files; atomically written outputs get 0666 & ~umask like open() would."""
+    import os
+    import stat
+
+    from torchbtf.io import atomic_open
+
+    old = os.umask(0o022)
+    try:
+        with atomic_open(tmp_path / "x.bin") as f:
+            f.write(b"abc")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(os.stat(tmp_path / "x.bin").st_mode) == 0o644

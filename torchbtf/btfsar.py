@@ -17,7 +17,6 @@ from __future__ import annotations
 import io as _io
 import json
 import os
-import tempfile
 import time
 import zipfile
 from pathlib import Path
@@ -27,6 +26,7 @@ import numpy as np
 import torch
 
 from .data import sampling
+from .io import atomic_open
 from .models.base import check_size
 from .multiscale import MultiscaleModel, MultiscaleParams
 from .support import Support
@@ -395,16 +395,8 @@ class BTFSAR:
         """Write the model to one compact ``.npz`` file, atomically (temp file + rename)."""
         path = Path(path)
         arrays = self._arrays()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez_compressed(f, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_open(path) as f:
+            np.savez_compressed(f, **arrays)
         return path
 
     @classmethod

@@ -6,52 +6,16 @@ Every file is written atomically: to a temporary file in the target folder, then
 from __future__ import annotations
 
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 from torch import Tensor
 
+from ..io import atomic_path, write_exr
 from .bump import linear_to_srgb
 
 __all__ = ["atomic_path", "write_depth", "write_image"]
-
-
-def _umask() -> int:
-    mask = os.umask(0)  # the only portable way to read it
-    os.umask(mask)
-    return mask
-
-
-class atomic_path:
-    """Context manager yielding a temporary path next to ``path``; replaces ``path`` on success.
-
-    Examples
-    --------
-    >>> import tempfile
-    >>> d = Path(tempfile.mkdtemp())
-    >>> with atomic_path(d / "a.txt") as tmp:
-    ...     _ = Path(tmp).write_text("hi")
-    >>> (d / "a.txt").read_text()
-    'hi'
-    """
-
-    def __init__(self, path: str | os.PathLike) -> None:
-        self.path = Path(path)
-
-    def __enter__(self) -> str:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, self.tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.", suffix=".tmp")
-        os.close(fd)
-        return self.tmp
-
-    def __exit__(self, exc_type, exc, tb) -> None:
-        if exc_type is None:
-            os.chmod(self.tmp, 0o666 & ~_umask())  # mkstemp makes 0600 files; use the usual mode
-            os.replace(self.tmp, self.path)
-        elif os.path.exists(self.tmp):
-            os.unlink(self.tmp)
 
 
 def _hwc(color: Tensor) -> np.ndarray:
@@ -97,18 +61,14 @@ def write_image(path: str | os.PathLike, color: Tensor, depth: Tensor | None = N
         with atomic_path(path) as tmp:
             Image.fromarray(u8[..., 0] if mode == "L" else u8, mode=mode).save(tmp, format="PNG")
     elif ext == ".exr":
-        import OpenEXR
-
         names = {1: "Y", 3: "RGB", 4: "RGBA"}[img.shape[2]]
-        channels = {c: np.ascontiguousarray(img[..., i]) for i, c in enumerate(names)}
+        channels = {c: img[..., i] for i, c in enumerate(names)}
         if depth is not None:
             d = depth.detach().to("cpu", torch.float32).numpy()
             if d.shape != img.shape[:2]:
                 raise ValueError(f"depth shape {d.shape} does not match the image {img.shape[:2]}")
-            channels["Z"] = np.ascontiguousarray(d)
-        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-        with atomic_path(path) as tmp:
-            OpenEXR.File(header, channels).write(tmp)
+            channels["Z"] = d
+        write_exr(path, channels)
     else:
         raise ValueError(f"unsupported image format {ext!r} for {path}; use .png or .exr")
     return path
@@ -133,11 +93,7 @@ def write_depth(path: str | os.PathLike, depth: Tensor) -> Path:
     d = depth.detach().to("cpu", torch.float32).numpy()
     ext = path.suffix.lower()
     if ext == ".exr":
-        import OpenEXR
-
-        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-        with atomic_path(path) as tmp:
-            OpenEXR.File(header, {"Z": np.ascontiguousarray(d)}).write(tmp)
+        write_exr(path, {"Z": d})
     elif ext == ".npy":
         with atomic_path(path) as tmp, open(tmp, "wb") as fh:
             np.save(fh, d)
