@@ -168,3 +168,37 @@ def test_errors(btf):
         BTFSAR(progress=False).fit(torch.rand(2, 2, 3, 8, 8))
     with pytest.raises(ValueError, match="too small"):
         BTFSAR(n_clusters=2, levels=4, progress=False).fit(btf.subset(views=[0, 1], lights=[0, 1]))
+
+
+def test_damaged_member_and_bad_metadata_are_clear_errors(model, tmp_path):
+    from torchbtf.cli import main
+
+    path = model.save(tmp_path / "m.npz")
+    data = bytearray(path.read_bytes())
+    with zipfile.ZipFile(path) as zf:
+        info = zf.getinfo("p:level0.coef.npy")
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra)
+    for k in range(start + 4, start + min(info.compress_size, 40)):
+        data[k] ^= 0xFF
+    bad = tmp_path / "bad.npz"
+    bad.write_bytes(bytes(data))
+    with pytest.raises(ValueError, match="corrupt"):
+        BTFSAR.load(bad)
+    assert main(["info", str(bad)]) == 2
+    # Metadata without a required key.
+    import json
+    with np.load(path, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    meta = json.loads(arrays["meta"].tobytes().decode())
+    del meta["levels"]
+    arrays["meta"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    np.savez(tmp_path / "nokey.npz", **arrays)
+    with pytest.raises(ValueError, match="incomplete"):
+        BTFSAR.load(tmp_path / "nokey.npz")
+
+
+def test_blend_consumes_the_callers_generator_like_one_draw(model):
+    g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)
+    model.synthesize(20.0, 45.0, 10.0, 10.0, size=(24, 24), generator=g1, interpolation="blend")
+    model.synthesize(20.0, 45.0, 10.0, 10.0, size=(24, 24), generator=g2)
+    assert torch.equal(g1.get_state(), g2.get_state())

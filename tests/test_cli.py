@@ -50,3 +50,15 @@ def test_demo_quick_writes_images_and_report(tmp_path):
     assert read_image(out / "wood_sar_256.png").shape == (3, 256, 256)
     assert read_image(out / "btf_syntheses.png").shape == (3, 512, 1024)
     assert BTFSAR.load(out / "material.npz").n_clusters == 6
+
+
+def test_linear_textures_are_srgb_encoded_in_8_bit_files(tmp_path):
+    from torchbtf.cli import save_texture
+    from torchbtf.data import linear_to_srgb
+
+    lin = torch.full((3, 4, 4), 0.2)
+    save_texture(tmp_path / "lin.png", lin, encoding="linear")
+    expect = int(float(linear_to_srgb(torch.tensor(0.2))) * 255 + 0.5)
+    assert int(read_image(tmp_path / "lin.png")[0, 0, 0]) == expect
+    save_texture(tmp_path / "srgb.png", lin, encoding="srgb")
+    assert int(read_image(tmp_path / "srgb.png")[0, 0, 0]) == int(0.2 * 255 + 0.5)

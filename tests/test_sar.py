@@ -271,3 +271,25 @@ def test_white_spectrum_has_the_distribution_of_the_fft_of_white_noise():
     e_odd = white_spectrum((n, 1, 5, 7), torch.float64, generator=torch.Generator().manual_seed(1))
     x_odd = torch.fft.irfft2(e_odd, s=(5, 7))
     assert float((torch.cov(x_odd.reshape(n, 35).T) - torch.eye(35, dtype=torch.float64)).abs().max()) < 0.05
+
+
+@pytest.mark.parametrize("support", [
+    Support.nearest(3, planes=3, kind="causal"),
+    Support.nearest(6, planes=3, kind="full"),
+    Support({(0, 0): [(1, 1), (2, 2)], (1, 1): [(0, 1)], (1, 0): [(0, 0), (2, 2)]}, 2),
+])
+def test_direct_correlations_at_the_frame_corner(support):
+    """Regression: lags (R, u2 > 0) read past the padded frame on the direct path (crash)."""
+    C = support.planes
+    x = torch.rand(1, C, 20, 18, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    a = SAREstimator(support, correlation="direct", stabilize=True)(x)
+    b = SAREstimator(support, correlation="fft", stabilize=True)(x)
+    assert torch.allclose(a.coef, b.coef, atol=1e-10) and torch.allclose(a.sigma2, b.sigma2, atol=1e-12)
+
+
+def test_loglik_describes_the_returned_model_after_a_shrink():
+    sup = noncausal_support()
+    x = SARSynthesizer()(true_params(sup), (64, 64), generator=torch.Generator().manual_seed(0))
+    p = SAREstimator(sup, method="ml", stabilize=True, max_variance_ratio=0.3)(x)  # forces a shrink
+    assert float(p.shrink) < 1 and p.info["shrunk_after_ml"]
+    assert float(p.loglik) == pytest.approx(float(sar_loglik(x, p)), rel=1e-9)

@@ -19,6 +19,7 @@ import json
 import os
 import time
 import zipfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -347,18 +348,21 @@ class BTFSAR:
                 tex = self.synthesize_cluster(int(self.cluster_of(ti, pi, tv, pv)[0]), size, generator)
             else:
                 clusters, weights = self.blend_weights(ti, pi, tv, pv)
+                # Every cluster is drawn with the same noise (same generator state), on the
+                # generator's device (the model's when none is given).
+                gdev = generator.device if generator is not None else self.device
                 state = generator.get_state() if generator is not None else None
                 seed = None if generator is not None else int(torch.randint(0, 2 ** 62, (1,)))
                 tex = 0
                 for c, w in zip(clusters.tolist(), weights.tolist()):
-                    g = torch.Generator()
+                    g = torch.Generator(device=gdev)
                     if state is not None:
                         g.set_state(state)
                     else:
                         g.manual_seed(seed)
                     tex = tex + w * self.synthesize_cluster(c, size, g)
-                if generator is not None:  # advance the caller's generator past one draw
-                    self.synthesize_cluster(int(clusters[0]), size, generator)
+                if generator is not None:  # advance the caller's generator past that one draw
+                    generator.set_state(g.get_state())
             if shading == "bump":
                 from .render.bump import bump_shade
 
@@ -409,7 +413,7 @@ class BTFSAR:
             # Our own handle: np.load leaks its file when the zip directory is unreadable.
             with open(path, "rb") as fh, np.load(fh, allow_pickle=False) as z:
                 arrays = {k: z[k] for k in z.files}
-        except (zipfile.BadZipFile, ValueError, OSError, EOFError) as e:
+        except (zipfile.BadZipFile, zlib.error, ValueError, OSError, EOFError) as e:
             raise ValueError(f"{path} is not a readable torchbtf model file (corrupt or truncated): {e}") from e
         if "meta" not in arrays:
             raise ValueError(f"{path} is not a torchbtf model file (no metadata)")
@@ -417,11 +421,20 @@ class BTFSAR:
             meta = json.loads(arrays["meta"].tobytes().decode())
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise ValueError(f"{path}: corrupt model metadata: {e}") from e
+        if not isinstance(meta, dict):
+            raise ValueError(f"{path}: corrupt model metadata (not a JSON object)")
         if meta.get("format") != FORMAT:
             raise ValueError(f"{path} is not a {FORMAT} file (format {meta.get('format')!r})")
         if meta.get("version") != FORMAT_VERSION:
             raise ValueError(f"{path} has format version {meta.get('version')!r}; this torchbtf reads version "
                              f"{FORMAT_VERSION}")
+        try:
+            return cls._from_arrays(arrays, meta, path)
+        except (KeyError, TypeError, IndexError) as e:
+            raise ValueError(f"{path}: corrupt or incomplete model file ({type(e).__name__}: {e})") from e
+
+    @classmethod
+    def _from_arrays(cls, arrays: dict, meta: dict, path) -> BTFSAR:
         missing = [k for k in ("labels", "representatives", "view_angles", "light_angles", "height_codes") if k not in arrays]
         if missing:
             raise ValueError(f"{path} is missing {missing}")

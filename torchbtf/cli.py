@@ -24,7 +24,7 @@ __all__ = ["demo", "main", "save_texture"]
 def save_texture(path: str | Path, image: torch.Tensor, encoding: str = "srgb") -> Path:
     """Write a ``(C, H, W)`` float texture in [0, 1]: PNG/JPEG as 8-bit, EXR as linear float32."""
     from . import io
-    from .data import srgb_to_linear
+    from .data import linear_to_srgb, srgb_to_linear
 
     path = Path(path)
     if image.dim() != 3:
@@ -33,8 +33,9 @@ def save_texture(path: str | Path, image: torch.Tensor, encoding: str = "srgb") 
     if path.suffix.lower() == ".exr":
         lin = srgb_to_linear(image.clamp(0, 1)) if encoding == "srgb" else image
         io.write_exr(path, lin.float().contiguous())
-    else:
-        io.write_image(path, (image.clamp(0, 1) * 255 + 0.5).to(torch.uint8))
+    else:  # 8-bit files are sRGB-encoded
+        enc = linear_to_srgb(image.clamp(0, 1)) if encoding == "linear" else image.clamp(0, 1)
+        io.write_image(path, (enc * 255 + 0.5).to(torch.uint8))
     return path
 
 

@@ -207,6 +207,9 @@ def correlations(y: torch.Tensor, support: Support, method: str = "auto") -> tup
     # the zero border of y0 removes the terms that do not belong to the torus.
     Hp, Wp = H + 2 * R, W + 2 * R
     yp = torch.nn.functional.pad(y, (R, R, R, R), mode="circular").reshape(B, C, Hp * Wp)
+    # The slice of the lag (R, u2 > 0) ends u2 past the frame: R trailing zeros (they only ever
+    # meet the zero side columns of a).
+    yp = torch.nn.functional.pad(yp, (0, R))
     a = torch.nn.functional.pad(y, (R, R)).reshape(B, C, H * Wp)  # rows of y, zero side columns
     start, stop = R * Wp, (R + H) * Wp  # where the rows of y sit in yp
     out = y.new_zeros(B, C, C, n, n)
@@ -802,6 +805,10 @@ class SAREstimator(nn.Module):
                 # σ̂ must be the residual variance of the shrunk coefficients.
                 sigma2 = _residual_variance(coef, eqs, slices)
                 ratio = _variance_ratio(coef, sigma2, support, grid, sample_var)
+                if "loglik" in fit:  # the stored likelihood is that of the returned (shrunk) model
+                    H, W = z.shape[-2:]
+                    fit["loglik"] = _loglik_terms(coef, support, (H, W), eqs, slices)[0] * H * W
+                    fit["info"] = {**fit["info"], "shrunk_after_ml": True}
         info = dict(fit.get("info") or {})
         info["variance_ratio"] = [float(r) for r in ratio.amax(1)]
         dt = x.dtype
