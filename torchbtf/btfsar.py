@@ -422,7 +422,7 @@ class BTFSAR:
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise ValueError(f"{path}: corrupt model metadata: {e}") from e
         if not isinstance(meta, dict):
-            raise ValueError(f"{path}: corrupt model metadata (not a JSON object)")
+            raise ValueError(f"{path}: corrupt model metadata (not a JSON object)")  # noqa: TRY004 (a corrupt file, not a caller type error)
         if meta.get("format") != FORMAT:
             raise ValueError(f"{path} is not a {FORMAT} file (format {meta.get('format')!r})")
         if meta.get("version") != FORMAT_VERSION:
