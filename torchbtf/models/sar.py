@@ -206,10 +206,9 @@ def correlations(y: torch.Tensor, support: Support, method: str = "auto") -> tup
     # the neighbour at lag u is a dot product of two contiguous slices offset by u1·Wp + u2;
     # the zero border of y0 removes the terms that do not belong to the torus.
     Hp, Wp = H + 2 * R, W + 2 * R
-    yp = torch.nn.functional.pad(y, (R, R, R, R), mode="circular").reshape(B, C, Hp * Wp)
-    # The slice of the lag (R, u2 > 0) ends u2 past the frame: R trailing zeros (they only ever
-    # meet the zero side columns of a).
-    yp = torch.nn.functional.pad(yp, (0, R))
+    # One extra wrapped row at the bottom: the slice of the lag (R, u2 > 0) ends u2 past the
+    # frame (those values only ever meet the zero side columns of a).
+    yp = torch.nn.functional.pad(y, (R, R, R, R + 1), mode="circular").reshape(B, C, (Hp + 1) * Wp)
     a = torch.nn.functional.pad(y, (R, R)).reshape(B, C, H * Wp)  # rows of y, zero side columns
     start, stop = R * Wp, (R + H) * Wp  # where the rows of y sit in yp
     out = y.new_zeros(B, C, C, n, n)
