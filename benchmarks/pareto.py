@@ -47,7 +47,6 @@ import math
 import os
 import statistics
 import sys
-import tempfile
 import time
 from collections.abc import Callable
 from functools import partial
@@ -61,6 +60,7 @@ from _util import machine, table
 
 from torchbtf import BTFSAR, MultiscaleModel, Support, UnstableModelError, metrics
 from torchbtf.data import sampling, synthetic_btf
+from torchbtf.io import atomic_open, atomic_path
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULTS: dict[str, Any] = {"n_clusters": 20, "levels": 3, "factor": "sar", "estimator": "ls", "support": None,
@@ -455,17 +455,9 @@ def plot(rows: list[dict[str, Any]], floor: dict[str, float] | None, path: str |
     handles, labels = axes[0].get_legend_handles_labels()
     fig.legend(handles, labels, loc="outside lower center", ncol=len(labels), fontsize=8, frameon=False)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp.png", dir=path.parent)
-    os.close(fd)
     try:
-        fig.savefig(tmp, dpi=120)
-        _readable(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+        with atomic_path(path) as tmp:  # temp name keeps the .png suffix for savefig
+            fig.savefig(tmp, dpi=120)
     finally:
         plt.close(fig)
     return path
@@ -740,25 +732,9 @@ def ubo81_row(size: int = 64) -> str:
             f"(not on the same pairs as the table).")
 
 
-def _readable(tmp: str) -> None:
-    """Give a temp file the permissions of a normally created one (mkstemp makes it 0600)."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
-
-
 def _write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        _readable(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path) as f:
+        f.write(text.encode("utf-8"))
 
 
 def main(argv=None) -> int:

@@ -32,12 +32,12 @@ import json
 import os
 import platform
 import statistics
-import tempfile
 import time
 
 import numpy as np
 import torch
 
+from torchbtf.io import atomic_open
 from torchbtf.models.base import UnstableModelError
 from torchbtf.models.car import CAREstimator, CARSynthesizer
 from torchbtf.models.gmrf import GMRFEstimator, GMRFSynthesizer
@@ -163,17 +163,8 @@ def markdown(res: dict) -> str:
 
 
 def _write_atomic(path: str, text: str) -> None:
-    folder = os.path.dirname(os.path.abspath(path))
-    os.makedirs(folder, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=folder, prefix=".table1-", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path) as f:
+        f.write(text.encode())
 
 
 def main(argv=None) -> dict:
