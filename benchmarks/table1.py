@@ -31,11 +31,10 @@ import argparse
 import json
 import os
 import platform
-import statistics
-import time
 
 import numpy as np
 import torch
+from _util import median_time
 
 from torchbtf.io import atomic_open
 from torchbtf.models.base import UnstableModelError
@@ -74,16 +73,6 @@ def rows() -> list[dict]:
         {"name": "GMRF 2D (pca2d)", "paper": "GMRF", "est": GMRFEstimator(half.diagonal(), stabilize=True),
          "syn": GMRFSynthesizer()},
     ]
-
-
-def median_time(fn, repeats: int) -> float:
-    fn()  # warm-up (allocator, lazy init)
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t0)
-    return statistics.median(ts)
 
 
 def texture_stats(synth: torch.Tensor, train: torch.Tensor) -> dict[str, float]:
