@@ -293,3 +293,46 @@ def test_stabilized_fit_is_accepted_by_the_synthesizer_after_float32_rounding():
     assert float(p.levels[-1].stability()["spectral_radius"]) < 0.999 + 1e-6
     y = m.sample(p, (64, 64), generator=torch.Generator().manual_seed(0))
     assert y.shape == (1, 3, 64, 64) and torch.isfinite(y).all()
+
+
+# ---------------------------------------------------------------------------- near-unit-root fits
+def test_band_limited_crops_synthesize_with_calibrated_variance():
+    """Upsampled and blurred photographs give near-unit-root CAR fits (recursion spectral radius
+    near 1): the recursion from a 32-px margin gave 0.63-0.75x the std (its start-up transient
+    decays as ρ^32). Method "auto" draws them from the stationary spectrum on the torus, for
+    which the estimator calibrated the variance: the std of 16 draws is within 5 % (measured
+    spread 1-2 %)."""
+    from torchbtf.models.car import car_synthesis_method
+    from torchbtf.textures import real_texture
+
+    for name, deg in [("gravel", "upsample2"), ("hubble_deep_field", "blur")]:
+        x = real_texture(name, deg, 64)
+        p = CAREstimator(stabilize=True)(x)
+        assert bool(car_synthesis_method(p.coef, p.support).all())
+        ys = torch.cat([car_synthesize(p, (64, 64), generator=_gen(s)) for s in range(16)])
+        ratio = ys.std((-2, -1)).mean(0) / x.std((-2, -1))[0]
+        torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=0.05, rtol=0)
+
+
+def test_spectral_method_has_the_model_covariance():
+    """method="spectral" is the torus CAR: its variance and lag-1 covariances are the model's
+    (density sampled on the output grid); "auto" keeps the recursion for a fit whose transient
+    dies out in the margin."""
+    from torchbtf.models.car import car_synthesis_method
+
+    p = _known_params(B=2)
+    assert not bool(car_synthesis_method(p.coef, p.support).any())
+    y = car_synthesize(p, (192, 192), generator=_gen(21), method="spectral")
+    z = y - p.mean[..., None, None]
+    S = p.spectral_density((192, 192))
+    S[:, 0, 0] = 0  # DC is the mean's
+    acf = torch.fft.ifft2(S.permute(0, 3, 4, 1, 2)).real
+    for u in [(0, 0), (1, 0), (0, 1)]:
+        emp = (z * torch.roll(z, shifts=(-u[0], -u[1]), dims=(-2, -1))).mean((-2, -1))
+        want = acf[:, torch.arange(3), torch.arange(3), u[0], u[1]]
+        torch.testing.assert_close(emp, want, rtol=0.1, atol=0.0)
+    assert torch.allclose(z.mean((-2, -1)), torch.zeros(2, 3, dtype=F64), atol=1e-12)
+    with pytest.raises(ValueError, match="method"):
+        car_synthesize(p, (8, 8), method="fft")
+    with pytest.raises(ValueError, match="method"):
+        CARSynthesizer(method="fft")

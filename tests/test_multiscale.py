@@ -215,7 +215,9 @@ def test_coherent_mode_needs_sar():
 
 def test_calibrated_octave_power_of_a_real_colour_texture():
     # Every octave of the synthesis (4 draws, summed over planes) within 1 dB of the training
-    # photograph's (its periodic component); the plain single level is off by more than 2 dB.
+    # photograph's (its periodic component) lifted by the crop's smooth part (the per-plane
+    # variance calibration spreads what the periodic component lacks over every octave: for this
+    # wood crop 5.5 dB); the plain single level is off by more than 2 dB.
     from torchbtf.metrics import _periodic_component
 
     x = builtin_texture(size=128, dtype=torch.float64)
@@ -226,5 +228,38 @@ def test_calibrated_octave_power_of_a_real_colour_texture():
     got = _octaves(_mean_periodogram(coh, coh.fit(x), n, 4), n) - ex
     plain = MultiscaleModel(levels=1, stabilize=True, mode="independent")
     off = _octaves(_mean_periodogram(plain, plain.fit(x), n, 4), n) - ex
-    assert float(got.abs().max()) < 1.0, got
+    lift = 10 * math.log10(float(x.var((-2, -1), correction=0).sum() / y.var((-2, -1), correction=0).sum()))
+    assert float((got - lift).abs().max()) < 1.0, (got, lift)
     assert float(off.abs().max()) > 2.0, off
+
+
+def test_plane_scale_calibrates_each_plane_of_a_blurred_photograph():
+    """The coherent mode's per-plane amplitudes make every plane's variance at the training size
+    the crop's, exactly (the octave gains alone match the periodic component summed over planes:
+    down to 0.42x the std of a blurred crop with a strong smooth part); 16 draws within 5 %
+    (coffee's filter is exact too, but its power sits in so few low frequencies that 16 draws of a
+    64² crop spread by 10 %: not used for the draws)."""
+    from torchbtf.models.spectral import half_weights
+    from torchbtf.textures import real_texture
+
+    for name in ("coffee", "chelsea", "hubble_deep_field"):
+        x = real_texture(name, "blur", 64)
+        m = MultiscaleModel(levels=3, stabilize=True)
+        p = m.fit(x)
+        assert p.scale.shape == (1, 3)
+        F = m.filter(p, (64, 64)).to(torch.complex128)
+        P = (F.abs() ** 2).sum(2) * half_weights(64, F.device)
+        P[..., 0, 0] = 0
+        torch.testing.assert_close(P.sum((-2, -1)) / 64 ** 2, x.var((-2, -1), correction=0), rtol=1e-5, atol=0)
+        if name == "coffee":
+            continue
+        ys = torch.cat([m.sample(p, (64, 64), generator=torch.Generator().manual_seed(s)) for s in range(16)])
+        ratio = ys.std((-2, -1)).mean(0) / x.std((-2, -1))[0]
+        torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=0.05, rtol=0)
+    tensors, meta = p.to_state()
+    q = MultiscaleParams.from_state(tensors, meta)
+    assert torch.equal(q.scale, p.scale) and torch.equal(p.select(0).scale, p.scale)
+    del tensors["scale"]  # a file written before the per-plane calibration
+    assert MultiscaleParams.from_state(tensors, meta).scale is None
+    with pytest.raises(ValueError, match="scale"):
+        MultiscaleParams(p.levels, "sar", "coherent", p.crossover, p.gains, -p.scale)

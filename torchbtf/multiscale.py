@@ -50,7 +50,7 @@ from .models.spectral import half_weights
 from .pyramid import collapse, gaussian_pyramid, laplacian_pyramid, level_sizes
 
 __all__ = ["CROSSOVERS", "MODES", "MultiscaleModel", "MultiscaleParams", "coherent_filter", "coherent_spectral_density",
-           "fit_blend", "octave_gain", "select_crossover"]
+           "fit_blend", "octave_gain", "plane_scale", "select_crossover"]
 
 MODES = ("coherent", "independent")
 # Candidate crossovers [cycles per pixel of a level's own lattice], chosen per image at fit time
@@ -71,6 +71,7 @@ class MultiscaleParams:
     mode: str = "independent"
     crossover: torch.Tensor | None = None
     gains: torch.Tensor | None = None
+    scale: torch.Tensor | None = None  # (B, C) per-plane amplitude of the coherent filter (fit_blend)
 
     def __post_init__(self):
         if self.mode not in MODES:
@@ -89,6 +90,11 @@ class MultiscaleParams:
                                   or not bool(torch.isfinite(g).all())):
                 raise ValueError(f"gains must be finite ({c.shape[0]}, octaves) dB, got "
                                  f"{tuple(g.shape) if isinstance(g, torch.Tensor) else g!r}")
+            a = self.scale
+            if a is not None and (tuple(a.shape) != (c.shape[0], self.levels[0].channels)
+                                  or not bool((torch.isfinite(a) & (a > 0)).all())):
+                raise ValueError(f"scale must be positive finite ({c.shape[0]}, {self.levels[0].channels}), got "
+                                 f"{tuple(a.shape) if isinstance(a, torch.Tensor) else a!r}")
 
     @property
     def batch_size(self) -> int:
@@ -96,16 +102,17 @@ class MultiscaleParams:
 
     def select(self, b) -> MultiscaleParams:
         idx = slice(b, b + 1) if isinstance(b, int) else b
-        c, g = self.crossover, self.gains
+        c, g, a = self.crossover, self.gains, self.scale
         return dataclasses.replace(self, levels=tuple(p.select(b) for p in self.levels),
-                                   crossover=None if c is None else c[idx], gains=None if g is None else g[idx])
+                                   crossover=None if c is None else c[idx], gains=None if g is None else g[idx],
+                                   scale=None if a is None else a[idx])
 
     def to(self, *args, **kwargs) -> MultiscaleParams:
         levels = tuple(p.to(*args, **kwargs) for p in self.levels)
         dev = levels[0].device  # a device move; crossover and gains stay float64
-        c, g = self.crossover, self.gains
+        c, g, a = self.crossover, self.gains, self.scale
         return dataclasses.replace(self, levels=levels, crossover=None if c is None else c.to(dev),
-                                   gains=None if g is None else g.to(dev))
+                                   gains=None if g is None else g.to(dev), scale=None if a is None else a.to(dev))
 
     def to_state(self, prefix: str = "") -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
         tensors: dict[str, torch.Tensor] = {}
@@ -114,7 +121,7 @@ class MultiscaleParams:
             t, m = p.to_state(f"{prefix}level{k}.")
             tensors.update(t)
             metas.append(m)
-        for name in ("crossover", "gains"):
+        for name in ("crossover", "gains", "scale"):
             if getattr(self, name) is not None:
                 tensors[f"{prefix}{name}"] = getattr(self, name).detach().cpu().to(torch.float64).contiguous()
         return tensors, {"factor": self.factor, "levels": metas, "mode": self.mode}
@@ -124,7 +131,7 @@ class MultiscaleParams:
         levels = tuple(params_from_state(tensors, m, f"{prefix}level{k}.") for k, m in enumerate(meta["levels"]))
         # Files written before the coherent mode hold Laplacian levels: independent synthesis.
         return cls(levels, meta["factor"], meta.get("mode", "independent"), tensors.get(f"{prefix}crossover"),
-                   tensors.get(f"{prefix}gains"))
+                   tensors.get(f"{prefix}gains"), tensors.get(f"{prefix}scale"))  # older files: no scale
 
 
 # ---------------------------------------------------------------------------- coherent synthesis
@@ -359,6 +366,31 @@ def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = 
     return choice, (gains if calibrate else None)
 
 
+def plane_scale(levels, x: torch.Tensor, crossover: torch.Tensor, gains: torch.Tensor | None) -> torch.Tensor:
+    """Per-plane amplitudes ``(B, C)`` that make the coherent synthesis' variance of every plane,
+    at ``x``'s size, equal to ``x``'s sample variance exactly.
+
+    The implied variance of plane ``i`` is ``(1/N) Σ_{t ≠ 0} S_ii(t)`` of the blended density
+    (:func:`coherent_spectral_density`, with the octave gains) on ``x``'s lattice (what
+    ``sample`` at that size draws; DC is the mean's). The octave gains match the periodic
+    component's octave powers summed over planes; this adds the crop's smooth part that the
+    periodic component lacks, spread over all frequencies (placing it in the lowest octave, as
+    the single-level SAR places half of it in its lowest ring, concentrates the variance in a
+    few frequencies: the std of 4 draws of coffee fell to 0.86×, docs/real_textures.md), and
+    the per-plane balance. Planes with no variance keep 1.
+    """
+    H, W = x.shape[-2:]
+    S = coherent_spectral_density(levels, (H, W), crossover, gains)
+    d = torch.diagonal(S, dim1=1, dim2=2).real.permute(0, 3, 1, 2)  # (B, C, H, Wr)
+    wcol = half_weights(W, d.device).clone()
+    d = d * wcol
+    d[..., 0, 0] = 0
+    implied = d.sum((-2, -1)) / (H * W)
+    target = x.to(torch.float64).to(d.device).var((-2, -1), correction=0)
+    ok = (target > 0) & (implied > 0)
+    return torch.where(ok, (target / implied.clamp_min(1e-300)).sqrt(), torch.ones_like(implied))
+
+
 def select_crossover(levels, x: torch.Tensor, candidates=CROSSOVERS) -> torch.Tensor:
     """The crossover of :func:`fit_blend` without calibration: ``(B,)``."""
     return fit_blend(levels, x, candidates, calibrate=False)[0]
@@ -383,7 +415,8 @@ def _cholesky(S: torch.Tensor) -> torch.Tensor:
 
 
 def coherent_filter(levels, size, crossover, dtype: torch.dtype = torch.complex128, tol: float = 0.0,
-                    gains: torch.Tensor | None = None, dilation: int = 1) -> torch.Tensor:
+                    gains: torch.Tensor | None = None, dilation: int = 1, scale: torch.Tensor | None = None
+                    ) -> torch.Tensor:
     """A synthesis filter ``F_t`` with ``F_t F_t^H = S_t`` of :func:`coherent_spectral_density`.
 
     Above the crossover the finest level owns the density: there ``F`` is its SAR filter
@@ -392,6 +425,7 @@ def coherent_filter(levels, size, crossover, dtype: torch.dtype = torch.complex1
     (a Gaussian field's distribution depends only on ``F F^H``, frequency by frequency). The
     DC entry is left to the mean (``sar_synthesize`` drops its noise). ``gains``, ``dilation``: as
     :func:`coherent_spectral_density` (the filter is scaled by the gain's square root).
+    ``scale (B, C)``: per-plane amplitudes, ``F → diag(scale) F`` (the density ``D S D``).
 
     Shape:
         ``(B, C, C, H, W // 2 + 1)`` in ``dtype``.
@@ -412,6 +446,8 @@ def coherent_filter(levels, size, crossover, dtype: torch.dtype = torch.complex1
     if gains is not None:
         amp = octave_gain(gains.to(c.device), _radial_frequency((h, w), _grid((h, w), c.device)) / dilation).sqrt()
         F.mul_(amp.to(F.real.dtype)[:, None, None])
+    if scale is not None:
+        F.mul_(scale.to(c.device).to(F.real.dtype)[:, :, None, None, None])
     return F
 
 
@@ -460,7 +496,9 @@ class MultiscaleModel:
         per image at fit time among :data:`CROSSOVERS` (:func:`fit_blend`).
     calibrate : bool
         Coherent mode: per-octave gains that give the synthesis the training image's power in
-        every octave (:func:`fit_blend`; one number per octave and image).
+        every octave (:func:`fit_blend`; one number per octave and image), then one amplitude per
+        plane that makes each plane's variance at the training size exactly the image's
+        (:func:`plane_scale`).
     **options
         Passed to each level's estimator (support, method, stabilize, ...).
 
@@ -505,7 +543,8 @@ class MultiscaleModel:
         levels = tuple(m.fit(b) for m, b in zip(self.models, bands))
         cands = CROSSOVERS if self.crossover is None else (self.crossover,)
         c, g = fit_blend(levels, x, cands, self.calibrate)
-        return MultiscaleParams(levels, self.factor, self.mode, c, g)
+        a = plane_scale(levels, x, c, g) if self.calibrate else None
+        return MultiscaleParams(levels, self.factor, self.mode, c, g, a)
 
     def _check(self, params: MultiscaleParams, skip_levels: int) -> None:
         if not isinstance(params, MultiscaleParams):
@@ -526,12 +565,14 @@ class MultiscaleModel:
         g = params.gains
         key = (tuple(p.coef.detach().cpu().numpy().tobytes() + p.sigma2.detach().cpu().numpy().tobytes()
                      for p in levels), levels[0].support, tuple(size), params.crossover.cpu().numpy().tobytes(),
-               None if g is None else g.cpu().numpy().tobytes(), skip_levels, dtype, str(levels[0].device))
+               None if g is None else g.cpu().numpy().tobytes(),
+               None if params.scale is None else params.scale.cpu().numpy().tobytes(), skip_levels, dtype,
+               str(levels[0].device))
         if key in self._cache:
             self._cache.move_to_end(key)
             return self._cache[key]
         F = coherent_filter(levels, size, params.crossover, dtype, self.models[skip_levels].synthesizer.tol,
-                            params.gains, 2 ** skip_levels)
+                            params.gains, 2 ** skip_levels, params.scale)
         if self.cache_size > 0:
             self._cache[key] = F
             while len(self._cache) > self.cache_size:

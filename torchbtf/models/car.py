@@ -39,6 +39,7 @@ __all__ = [
     "calibrate_noise_cov",
     "car_fit",
     "car_recursion",
+    "car_synthesis_method",
     "car_synthesize",
     "car_transfer",
     "wavefront_slope",
@@ -49,6 +50,12 @@ DEFAULT_PRIOR = 1e-6
 DEFAULT_BETA0 = 2.0
 CHECK_GRID = (128, 128)
 DEFAULT_MARGIN = 32
+# The recursion from zeros is used when its start-up transient (amplitude ~ ρ^margin, ρ the
+# recursion's spectral radius) has died out to this within the discarded margin; otherwise (a
+# near-unit-root fit: band-limited input) the field is drawn from the exact stationary spectrum
+# on the output torus (car_synthesize, method "auto").
+BURN_IN_TOL = 1e-2
+SYNTHESIS_METHODS = ("auto", "recursion", "spectral")
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -90,18 +97,20 @@ def wavefront_slope(offsets) -> int:
     return w
 
 
-def car_transfer(coef: torch.Tensor, support: Support, size) -> torch.Tensor:
+def car_transfer(coef: torch.Tensor, support: Support, size, half: bool = False) -> torch.Tensor:
     """``B_t = I − Σ_s A_s exp(+i ω_st)`` on the full frequency grid of ``size``.
 
+    ``half``: only the ``W // 2 + 1`` columns of the rfft half grid.
+
     Shape:
-        coef ``(B, T)`` → complex128 ``(B, H, W, d, d)``.
+        coef ``(B, T)`` → complex128 ``(B, H, W, d, d)`` (``(B, H, W // 2 + 1, d, d)`` with ``half``).
     """
     H, W = check_size(size)
     offs, _ = _layout(support)
     d = support.planes
     g = _gamma(coef.to(torch.float64), support).reshape(-1, d, len(offs), d).to(torch.complex128)
     w1 = 2 * math.pi * torch.arange(H, dtype=torch.float64, device=coef.device) / H
-    w2 = 2 * math.pi * torch.arange(W, dtype=torch.float64, device=coef.device) / W
+    w2 = 2 * math.pi * torch.arange(W // 2 + 1 if half else W, dtype=torch.float64, device=coef.device) / W
     s = torch.tensor(offs, dtype=torch.float64, device=coef.device)
     ph = torch.exp(1j * (s[:, 0, None, None] * w1[:, None] + s[:, 1, None, None] * w2[None, :]))  # (η, H, W)
     A = torch.einsum("bikj,khw->bhwij", g, ph)
@@ -582,6 +591,10 @@ class CAREstimator(nn.Module):
         (on the fit lattice up to 128², DC excluded) equals its sample variance: the Bayesian
         ``Σ̂`` is the one-step prediction error, which gives the right field variance only for
         a well-specified model (measured on real textures: 0.25–1.2×, docs/real_textures.md).
+        The implied variance is that of the synthesis ``CARSynthesizer(method="auto")`` will
+        use for the fit (:func:`car_synthesis_method`): the stationary field seen through an
+        ``H × W`` window (Fejér-weighted density on a grid up to 4× finer) for the recursion,
+        the density sampled on the ``H × W`` torus for the spectral draw.
 
     Shape:
         ``forward(x)``: ``x (B, C, H, W)`` → :class:`CARParams` batched over B, in x's dtype.
@@ -668,7 +681,14 @@ class CAREstimator(nn.Module):
             target = torch.diagonal(G, dim1=1, dim2=2)[:, :C] / n  # sample variances of the (KL) planes
             h, w = x.shape[-2:]
             grid = (max(h, min(4 * h, 256)), max(w, min(4 * w, 256)))
-            cov, _ = calibrate_noise_cov(coef, cov, support, grid, target, window=(h, w))
+            # Exact for the synthesis that method "auto" will use: the recursion's stationary field
+            # seen through an h×w window, or the spectral draw on the h×w torus (DC excluded).
+            spec = car_synthesis_method(coef.to(x.dtype).to(torch.float64), support)  # as stored
+            rec = ~spec
+            if bool(rec.any()):
+                cov[rec] = calibrate_noise_cov(coef[rec], cov[rec], support, grid, target[rec], window=(h, w))[0]
+            if bool(spec.any()):
+                cov[spec] = calibrate_noise_cov(coef[spec], cov[spec], support, (h, w), target[spec])[0]
         dt = x.dtype
         return CARParams(coef=coef.to(dt), noise_cov=cov.to(dt), mean=mean.to(dt), support=support,
                          basis=None if basis is None else basis.to(dt), shrink=shrink.to(dt),
@@ -781,12 +801,53 @@ def _stationary_std(params: CARParams) -> torch.Tensor:
     return torch.diagonal(S.real.mean((1, 2)), dim1=-2, dim2=-1).amax().clamp_min(0).sqrt()
 
 
-def car_synthesize(params: CARParams, size, generator: torch.Generator | None = None,
-                   margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3) -> torch.Tensor:
-    """Draw one CAR field per batch entry by the causal recursion (functional core).
+def car_synthesis_method(coef: torch.Tensor, support: Support, margin: int = DEFAULT_MARGIN,
+                         radius: torch.Tensor | None = None) -> torch.Tensor:
+    """Per batch entry, whether ``method="auto"`` synthesizes by the spectrum (True) or the recursion.
 
-    The recursion runs on ``(H + margin) × (W + 2·margin)`` from zeros and the start-up
-    margin (top, left, right) is discarded, so the output is (close to) stationary.
+    The recursion from zeros is stationary to within its start-up transient, whose amplitude
+    after the ``margin`` discarded rows decays as ``ρ^margin`` (``ρ``: the recursion's spectral
+    radius, :func:`_spectral_radius`). Where that is above :data:`BURN_IN_TOL` (``ρ`` above
+    0.866 for the default margin of 32: near-unit-root fits of band-limited images, whose
+    recursion would give 0.6–0.8× the stationary std, docs/real_textures.md) the field is drawn
+    from the exact stationary spectral density on the output torus instead. Shape: ``(B,)`` bool.
+    """
+    rad = _spectral_radius(coef, support) if radius is None else radius
+    return rad.to(torch.float64).clamp(0, 1) ** margin > BURN_IN_TOL
+
+
+def _car_spectral(params: CARParams, size: tuple[int, int], generator: torch.Generator | None) -> torch.Tensor:
+    """The torus CAR ``B Y = e`` on ``size`` by FFT: ``Ŷ_t = B_t^{-1} Σ^{1/2} ε̂_t``, DC dropped (the mean's).
+
+    Its covariance is the model's spectral density sampled on the output grid, exactly (what
+    :func:`calibrate_noise_cov` with ``window=None`` calibrates). Shape: ``(B, C, H, W)`` (KL
+    planes for ``pca2d``), in ``params.dtype``.
+    """
+    H, W = size
+    B, C = params.mean.shape
+    dt, dev = params.dtype, params.device
+    _, inv = _det_inv(car_transfer(params.coef, params.support, (H, W), half=True))  # (B, H, Wr, C, C)
+    L = torch.linalg.cholesky(params.noise_cov.to(torch.float64)).to(torch.complex128)
+    F = inv @ L[:, None, None]
+    eps = torch.randn(B, C, H, W, generator=generator, dtype=dt, device=dev)
+    E = torch.fft.rfft2(eps.to(torch.float64))
+    Y = torch.einsum("bhwij,bjhw->bihw", F, E)
+    Y[..., 0, 0] = 0
+    return torch.fft.irfft2(Y, s=(H, W)).to(dt)
+
+
+def car_synthesize(params: CARParams, size, generator: torch.Generator | None = None,
+                   margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3,
+                   method: str = "auto") -> torch.Tensor:
+    """Draw one CAR field per batch entry (functional core).
+
+    ``method="recursion"``: the causal recursion runs on ``(H + margin) × (W + 2·margin)`` from
+    zeros and the start-up margin (top, left, right) is discarded, so the output is (close to)
+    stationary. ``"spectral"``: the exact stationary spectrum on the ``H × W`` torus by FFT
+    (a periodic tile; ``B_t^{-1} Σ^{1/2}`` times white noise). ``"auto"`` (default): the
+    recursion where its start-up transient dies out within the margin, the spectrum otherwise
+    (:func:`car_synthesis_method`; :class:`CAREstimator` calibrates each fit's variance for the
+    method ``"auto"`` will use).
 
     Shape:
         returns ``(B, C, H, W)`` in ``params.dtype``.
@@ -800,6 +861,8 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
     H, W = check_size(size)
     if not isinstance(margin, int) or margin < 0:
         raise ValueError(f"margin must be a non-negative int, got {margin!r}")
+    if method not in SYNTHESIS_METHODS:
+        raise ValueError(f"method must be one of {SYNTHESIS_METHODS}, got {method!r}")
     # A 64² grid (a subgrid of the estimator's 128² check grid, so a stabilized fit passes).
     det, rad = _validity(params.coef, params.support, (64, 64))
     if (det < tol).any() or (rad >= 1).any():
@@ -809,12 +872,19 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
             f"(tolerance {tol:g}), recursion spectral radius {float(rad[b]):.4g} (must be < 1)")
     dt, dev = params.dtype, params.device
     B, C = params.mean.shape
-    He, We = H + margin, W + 2 * margin
-    L = torch.linalg.cholesky(params.noise_cov.to(torch.float64)).to(dt)
-    eps = torch.randn(B, He, We, C, generator=generator, dtype=dt, device=dev)
-    e = (eps @ L.transpose(1, 2)[:, None]).permute(0, 3, 1, 2)
-    limit = guard * float(_stationary_std(params))
-    z = car_recursion(params.coef, params.support, e, guard=limit)[:, :, margin:, margin:margin + W]
+    spectral = torch.full((B,), method == "spectral", dtype=torch.bool, device=dev) if method != "auto" \
+        else car_synthesis_method(params.coef, params.support, margin, rad).to(dev)
+    if bool(spectral.all()):
+        z = _car_spectral(params, (H, W), generator)
+    else:
+        He, We = H + margin, W + 2 * margin
+        L = torch.linalg.cholesky(params.noise_cov.to(torch.float64)).to(dt)
+        eps = torch.randn(B, He, We, C, generator=generator, dtype=dt, device=dev)
+        e = (eps @ L.transpose(1, 2)[:, None]).permute(0, 3, 1, 2)
+        limit = guard * float(_stationary_std(params))
+        z = car_recursion(params.coef, params.support, e, guard=limit)[:, :, margin:, margin:margin + W]
+        if bool(spectral.any()):  # a mixed batch: the near-unit-root entries from their spectrum
+            z = torch.where(spectral[:, None, None, None], _car_spectral(params, (H, W), generator), z)
     if params.basis is not None:
         return kl_inverse(z, params.mean, params.basis)
     return z + params.mean.to(dt)[..., None, None]
@@ -842,14 +912,17 @@ class CARSynthesizer(nn.Module):
     torch.Size([1, 3, 64, 48])
     """
 
-    def __init__(self, margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3):
+    def __init__(self, margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3,
+                 method: str = "auto"):
         super().__init__()
-        self.margin, self.tol, self.guard = margin, float(tol), float(guard)
+        if method not in SYNTHESIS_METHODS:
+            raise ValueError(f"method must be one of {SYNTHESIS_METHODS}, got {method!r}")
+        self.margin, self.tol, self.guard, self.method = margin, float(tol), float(guard), method
 
     def forward(self, params: CARParams, size=(256, 256), generator: torch.Generator | None = None) -> torch.Tensor:
         if not isinstance(params, CARParams):
             raise TypeError(f"expected CARParams, got {type(params).__name__}")
-        return car_synthesize(params, size, generator, self.margin, self.tol, self.guard)
+        return car_synthesize(params, size, generator, self.margin, self.tol, self.guard, self.method)
 
     def extra_repr(self) -> str:
-        return f"margin={self.margin}, tol={self.tol:g}"
+        return f"margin={self.margin}, tol={self.tol:g}, method={self.method!r}"
