@@ -37,7 +37,7 @@ from .base import (
     check_texture,
 )
 from .region import StationaryRegion
-from .spectral import half_weights, kl_basis, kl_inverse
+from .spectral import half_weights, kl_basis, kl_forward, kl_inverse, periodic_component
 
 __all__ = [
     "GMRFEstimator",
@@ -139,6 +139,11 @@ class GMRFParams(FactorParams):
         Factor the coefficients were multiplied by to make the model valid.
     spectral : str
         ``"pca2d"``.
+    radial : Tensor ``(B, C, K)`` or None
+        Band-limit factor: a radial power gain [dB] per decorrelated plane at the fixed
+        frequencies :data:`torchbtf.models.sar.RADIAL_NODES` (cycles/pixel), multiplying the
+        density (:func:`torchbtf.models.sar.radial_gain`): the MTF of a band-limited image, which
+        a 3-neighbour GMRF cannot follow. None: no factor (files written before it).
 
     Examples
     --------
@@ -155,6 +160,7 @@ class GMRFParams(FactorParams):
     basis: torch.Tensor | None = None
     shrink: torch.Tensor | None = None
     spectral: str = "pca2d"
+    radial: torch.Tensor | None = None
 
     def __post_init__(self):
         _check_support(self.support)
@@ -172,6 +178,11 @@ class GMRFParams(FactorParams):
             raise ValueError(f"basis must be ({B}, {C}, {C}), got {tuple(self.basis.shape)}")
         if self.spectral != "pca2d":
             raise ValueError(f"GMRF params support spectral='pca2d' only, got {self.spectral!r}")
+        if self.radial is not None:
+            from .sar import RADIAL_NODES
+
+            if tuple(self.radial.shape) != (B, C, len(RADIAL_NODES)):
+                raise ValueError(f"radial must be ({B}, {C}, {len(RADIAL_NODES)}), got {tuple(self.radial.shape)}")
 
     @property
     def channels(self) -> int:
@@ -205,8 +216,19 @@ class GMRFParams(FactorParams):
         return {"min_denominator": mn, "min_abs_det": mn, "cond": cond}
 
     def spectral_density(self, size) -> torch.Tensor:
-        """``S(ω) = σ² / denominator`` of the decorrelated planes, ``(B, C, H, W//2+1)`` float64."""
-        return self.sigma2.to(torch.float64)[..., None, None] / self.denominator(size)
+        """``S(ω) = σ² g(|f|) / denominator`` of the decorrelated planes (``g``: the band-limit
+        factor, 1 without one), ``(B, C, H, W//2+1)`` float64."""
+        return self.sigma2.to(torch.float64)[..., None, None] * _radial_power(self.radial, size, self.coef.device) \
+            / self.denominator(size)
+
+
+def _radial_power(radial: torch.Tensor | None, size, device) -> torch.Tensor | float:
+    """The band-limit power gain ``(B, C, H, W//2+1)`` on the rfft half grid of ``size`` (1.0 without one)."""
+    if radial is None:
+        return 1.0
+    from .sar import _radial_freq, radial_gain
+
+    return radial_gain(radial.to(torch.float64), _radial_freq(tuple(size), device))
 
 
 # ---------------------------------------------------------------------------- estimation
@@ -304,10 +326,10 @@ def _kl_variances(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor) -> t
 
 
 def calibrate_sigma2(coef: torch.Tensor, support: Support, size, target: torch.Tensor,
-                     sigma2: torch.Tensor | None = None) -> torch.Tensor:
-    """``σ²`` per plane whose implied variance ``σ² (1/N) Σ_{t ≠ 0} 1 / denominator_t`` (on the
-    ``size`` lattice, DC excluded) equals ``target`` exactly; planes with ``target == 0`` keep
-    ``sigma2`` when given. Shape: ``(B, C)`` float64.
+                     sigma2: torch.Tensor | None = None, radial: torch.Tensor | None = None) -> torch.Tensor:
+    """``σ²`` per plane whose implied variance ``σ² (1/N) Σ_{t ≠ 0} g_t / denominator_t`` (on the
+    ``size`` lattice, DC excluded; ``g`` the band-limit factor ``radial``, 1 without) equals
+    ``target`` exactly; planes with ``target == 0`` keep ``sigma2`` when given. Shape: ``(B, C)`` float64.
 
     The pseudo-likelihood ``σ̂²`` is the conditional variance, which fixes the field variance
     only for a well-specified model; a shrunk (stabilized) fit has the shape of the shrunk
@@ -317,7 +339,7 @@ def calibrate_sigma2(coef: torch.Tensor, support: Support, size, target: torch.T
     H, W = check_size(size)
     den = gmrf_denominator(coef, support, (H, W))  # (B, C, H, W//2+1)
     w = half_weights(W, coef.device)
-    g = w / den
+    g = w * _radial_power(radial, (H, W), coef.device) / den
     g[..., 0, 0] = 0
     gain = g.sum((-2, -1)) / (H * W)
     out = target.to(torch.float64) / gain
@@ -350,6 +372,15 @@ class GMRFEstimator(nn.Module):
     calibrate : bool
         Set ``σ²`` so that the implied variance of every KL plane (on the fit lattice up to
         128², DC excluded) equals its sample variance exactly (:func:`calibrate_sigma2`).
+    band_limit : bool
+        Fit the radial band-limit factor ``params.radial`` (images of at least 16²; default):
+        per KL plane, the gain at the 16 rings of :func:`torchbtf.metrics.power_spectrum_distance`
+        and the corners that makes the model's ring powers those of the plane's periodic
+        component (:func:`torchbtf.models.sar.fit_radial_gain`, as the SAR's; the same share
+        :data:`torchbtf.models.sar.BAND_SMOOTH_SHARE` of the crop's smooth part in the lowest
+        ring), before the variance calibration. A 3-neighbour GMRF's density is nearly flat; a
+        blurred or upsampled image loses 30-90 dB towards Nyquist (measured without it: 7-21 dB
+        median spectrum distance, docs/real_textures.md).
 
     Shape:
         ``forward(x)``: ``x (B, C, H, W)`` → :class:`GMRFParams` batched over B, in x's dtype.
@@ -363,7 +394,7 @@ class GMRFEstimator(nn.Module):
 
     def __init__(self, support: Support | None = None, spectral: str = "pca2d", stabilize: bool = False,
                  tol: float = DEFAULT_TOL, calibrate: bool = True,
-                 support_bytes: int | None = None):
+                 support_bytes: int | None = None, band_limit: bool = True):
         super().__init__()
         if spectral != "pca2d":
             raise ValueError(f"GMRF supports spectral='pca2d' only (a per-plane LS fit of a 3D GMRF is "
@@ -375,6 +406,7 @@ class GMRFEstimator(nn.Module):
         self.support, self.spectral, self.stabilize, self.tol = support, spectral, stabilize, float(tol)
         self.calibrate = bool(calibrate)
         self.support_bytes = support_bytes
+        self.band_limit = bool(band_limit)
 
     def _support_for(self, C: int, x: torch.Tensor | None = None) -> Support:
         if self.support is None and x is not None and self.support_bytes and min(x.shape[-2:]) >= 16:
@@ -417,16 +449,36 @@ class GMRFEstimator(nn.Module):
             # σ² must be the residual variance of the shrunk coefficients.
             G, offs = fit["gram"], support.spatial_offsets()
             sigma2 = _residual_variance(coef, support, G, offs, fit["n"])
+        radial = None
+        if getattr(self, "band_limit", False) and min(x.shape[-2:]) >= 16:
+            radial = _fit_band(x, mean, basis, coef, sigma2, support)
         if self.calibrate:
             target = _kl_variances(x, mean, basis)
             grid = (min(x.shape[-2], CHECK_GRID[0]), min(x.shape[-1], CHECK_GRID[1]))
-            sigma2 = calibrate_sigma2(coef, support, grid, target, sigma2)
+            sigma2 = calibrate_sigma2(coef, support, grid, target, sigma2, radial)
         dt = x.dtype
         return GMRFParams(coef=coef.to(dt), sigma2=sigma2.to(dt), mean=mean.to(dt), support=support,
-                          basis=basis.to(dt), shrink=shrink.to(dt), spectral=self.spectral)
+                          basis=basis.to(dt), shrink=shrink.to(dt), spectral=self.spectral,
+                          radial=None if radial is None else radial.to(dt))
 
     def extra_repr(self) -> str:
         return f"spectral={self.spectral!r}, stabilize={self.stabilize}, tol={self.tol:g}, support={self.support!r}"
+
+
+def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor, coef: torch.Tensor,
+              sigma2: torch.Tensor, support: Support) -> torch.Tensor:
+    """The band-limit gains ``(B, C, K)`` [dB] of each KL plane (see ``GMRFEstimator(band_limit)``)."""
+    from .sar import BAND_GRID, BAND_SMOOTH_SHARE, _ring_target, fit_radial_gain
+
+    B, C, H, W = x.shape
+    raw = kl_forward(x.to(torch.float64), mean.to(torch.float64), basis.to(torch.float64))
+    z = periodic_component(raw)
+    z = z - z.mean((-2, -1), keepdim=True)
+    extra = raw.var((-2, -1), correction=0) - z.pow(2).mean((-2, -1))  # the crop's smooth part
+    tg = _ring_target(z.reshape(B * C, 1, H, W), BAND_SMOOTH_SHARE * extra.reshape(-1))
+    bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
+    model = sigma2.to(torch.float64)[..., None, None] / gmrf_denominator(coef, support, bgrid)
+    return fit_radial_gain(model.reshape(B * C, bgrid[0], -1), bgrid, target=tg).reshape(B, C, -1)
 
 
 # ---------------------------------------------------------------------------- synthesis
@@ -455,7 +507,8 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
         raise UnstableModelError(
             f"GMRF params of batch entry {b} are invalid at size {H}x{W}: min_ω (1 − 2 Σ a_s cos ω·s) = "
             f"{float(mn[b]):.3g} < tolerance {tol:g}")
-    filt = (params.sigma2.to(torch.float64)[..., None, None] / den).sqrt().to(dt)
+    filt = (params.sigma2.to(torch.float64)[..., None, None] * _radial_power(params.radial, (H, W), dev)
+            / den).sqrt().to(dt)
     if noise is None:
         noise = torch.randn(B, C, H, W, generator=generator, dtype=dt, device=dev)
     elif tuple(noise.shape) != (B, C, H, W):
