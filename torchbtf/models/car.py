@@ -30,7 +30,7 @@ from .base import (
     check_texture,
 )
 from .region import StationaryRegion
-from .spectral import kl_basis, kl_inverse
+from .spectral import kl_basis, kl_inverse, periodic_component
 
 __all__ = [
     "CAREstimator",
@@ -249,6 +249,25 @@ def _validity(coef: torch.Tensor, support: Support, size=CHECK_GRID) -> tuple[to
     return _det_grid(coef, support, size)(1.0), _spectral_radius(coef, support)
 
 
+def _radial_filter(radial: torch.Tensor | None, basis: torch.Tensor | None, size, half: bool = False
+                   ) -> torch.Tensor | None:
+    """The band-limit factor ``M = U diag(sqrt g(|f|)) Uᵀ`` (``U = basis``; ``diag(sqrt g)`` without
+    one) on the grid of ``size``: real ``(B, H, W, C, C)`` (``W // 2 + 1`` columns with ``half``), or None."""
+    if radial is None:
+        return None
+    from .sar import radial_gain
+
+    H, W = size
+    dev = radial.device
+    f1 = torch.fft.fftfreq(H, dtype=torch.float64, device=dev)
+    f2 = (torch.fft.rfftfreq if half else torch.fft.fftfreq)(W, dtype=torch.float64, device=dev)
+    amp = radial_gain(radial.to(torch.float64), torch.sqrt(f1[:, None] ** 2 + f2[None, :] ** 2)).sqrt()  # (B, C, H, W')
+    if basis is None:
+        return torch.diag_embed(amp.permute(0, 2, 3, 1))
+    U = basis.to(torch.float64)
+    return torch.einsum("bik,bkhw,bjk->bhwij", U, amp, U)
+
+
 def _fejer(n: int, L: int, device) -> torch.Tensor:
     """``|Σ_{k<n} e^{iωk}|² / n²`` at the ``L`` frequencies ``ω = 2π t / L``."""
     w = 2 * math.pi * torch.arange(L, dtype=torch.float64, device=device) / L
@@ -258,7 +277,8 @@ def _fejer(n: int, L: int, device) -> torch.Tensor:
 
 
 def calibrate_noise_cov(coef: torch.Tensor, cov: torch.Tensor, support: Support, size,
-                        target: torch.Tensor, iters: int = 30, window=None) -> tuple[torch.Tensor, torch.Tensor]:
+                        target: torch.Tensor, iters: int = 30, window=None, radial: torch.Tensor | None = None,
+                        radial_basis: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Scale the noise covariance, ``Σ → D Σ D`` with ``D`` diagonal positive, so that the
     implied variance of every plane equals ``target``.
 
@@ -269,13 +289,17 @@ def calibrate_noise_cov(coef: torch.Tensor, cov: torch.Tensor, support: Support,
     long margin gives. It is quadratic in ``D``; ``D`` is found
     by the fixed-point ``D_i ← D_i sqrt(target_i / implied_i)`` (exact for a diagonal ``Σ``
     in one step; the colour correlations of ``Σ`` are kept). Returns ``(Σ, relative error of
-    the implied variance (B, C))``, float64.
+    the implied variance (B, C))``, float64. ``radial``, ``radial_basis``: the band-limit factor
+    (:class:`CARParams`), ``B_t^{-1} → M_t B_t^{-1}``.
 
     Shape:
         coef ``(B, T)``, cov ``(B, C, C)``, target ``(B, C)``.
     """
     H, W = check_size(size)
     _, inv = _det_inv(car_transfer(coef, support, (H, W)))  # (B, H, W, C, C)
+    Mr = _radial_filter(radial, radial_basis, (H, W))
+    if Mr is not None:
+        inv = Mr.to(inv.dtype) @ inv
     if window is None:
         wt = torch.ones(H, W, dtype=torch.float64, device=coef.device)
         wt[0, 0] = 0  # DC excluded
@@ -369,6 +393,13 @@ class CARParams(FactorParams):
         ``"3d"`` or ``"pca2d"``.
     beta : float or None
         Posterior degrees of freedom ``β = β0 + n − 1`` of the Bayesian estimate.
+    radial : Tensor ``(B, C, K)`` or None
+        Band-limit factor: a radial power gain [dB] per colour component at
+        :data:`torchbtf.models.sar.RADIAL_NODES` (cycles/pixel). The field is ``M Y`` with
+        ``M(f) = U diag(sqrt g(|f|)) Uᵀ`` (``U = radial_basis``; per KL plane for ``pca2d``): the
+        MTF of a band-limited image. None: no factor.
+    radial_basis : Tensor ``(B, C, C)`` or None
+        The colour components of ``radial`` (KL basis of the training planes, ``3d`` only).
 
     Examples
     --------
@@ -386,6 +417,8 @@ class CARParams(FactorParams):
     shrink: torch.Tensor | None = None
     spectral: str = "3d"
     beta: float | None = None
+    radial: torch.Tensor | None = None
+    radial_basis: torch.Tensor | None = None
 
     def __post_init__(self):
         _check_causal(self.support)
@@ -406,6 +439,13 @@ class CARParams(FactorParams):
             raise ValueError(f"basis must be ({B}, {C}, {C}), got {tuple(self.basis.shape)}")
         if self.spectral not in ("3d", "pca2d"):
             raise ValueError(f"spectral must be '3d' or 'pca2d', got {self.spectral!r}")
+        if self.radial is not None:
+            from .sar import RADIAL_NODES
+
+            if tuple(self.radial.shape) != (B, C, len(RADIAL_NODES)):
+                raise ValueError(f"radial must be ({B}, {C}, {len(RADIAL_NODES)}), got {tuple(self.radial.shape)}")
+        if self.radial_basis is not None and (self.radial is None or tuple(self.radial_basis.shape) != (B, C, C)):
+            raise ValueError(f"radial_basis must be ({B}, {C}, {C}) and needs radial")
 
     @property
     def channels(self) -> int:
@@ -444,6 +484,9 @@ class CARParams(FactorParams):
     def spectral_density(self, size) -> torch.Tensor:
         """``S_t = B_t^{-1} Σ B_t^{-H}`` (rotated back by the KL basis for ``pca2d``), ``(B, H, W, C, C)``."""
         _, inv = _det_inv(self.transfer(size))
+        Mr = _radial_filter(self.radial, self.radial_basis, check_size(size))
+        if Mr is not None:
+            inv = Mr.to(inv.dtype) @ inv
         S = inv @ self.noise_cov.to(torch.complex128)[:, None, None] @ inv.conj().transpose(-1, -2)
         if self.basis is not None:
             U = self.basis.to(torch.complex128)[:, None, None]
@@ -609,7 +652,7 @@ class CAREstimator(nn.Module):
     def __init__(self, support: Support | None = None, prior: float | torch.Tensor = DEFAULT_PRIOR,
                  beta0: float = DEFAULT_BETA0, spectral: str = "3d", stabilize: bool = False,
                  tol: float = DEFAULT_TOL, calibrate: bool = True,
-                 support_bytes: int | None = 1400):
+                 support_bytes: int | None = 1400, band_limit: bool = True):
         super().__init__()
         if spectral not in ("3d", "pca2d"):
             raise ValueError(f"spectral must be '3d' or 'pca2d', got {spectral!r}")
@@ -625,6 +668,7 @@ class CAREstimator(nn.Module):
         self.spectral, self.stabilize, self.tol = spectral, stabilize, float(tol)
         self.calibrate = bool(calibrate)
         self.support_bytes = support_bytes
+        self.band_limit = bool(band_limit)
 
     def _support_for(self, C: int, x: torch.Tensor | None = None) -> Support:
         if self.support is None and x is not None and self.support_bytes and min(x.shape[-2:]) >= 16:
@@ -676,26 +720,81 @@ class CAREstimator(nn.Module):
             cov = _lambda(fit["V"], coef, support) / fit["beta"]
             if self.spectral == "pca2d":
                 cov = torch.diag_embed(torch.diagonal(cov, dim1=1, dim2=2))
+        C, h, w = x.shape[1:]
+        target = torch.diagonal(G, dim1=1, dim2=2)[:, :C] / n  # sample variances of the (KL) planes
+        grid = (max(h, min(4 * h, 256)), max(w, min(4 * w, 256)))
+        # Exact for the synthesis that method "auto" will use: the recursion's stationary field
+        # seen through an h×w window, or the spectral draw on the h×w torus (DC excluded).
+        spec = car_synthesis_method(coef.to(x.dtype).to(torch.float64), support)  # as stored
+        rec = ~spec
+
+        def calib(cov, radial, rbasis):
+            cov = cov.clone()
+            for sel, size, win in ((rec, grid, (h, w)), (spec, (h, w), None)):
+                if bool(sel.any()):
+                    cov[sel] = calibrate_noise_cov(
+                        coef[sel], cov[sel], support, size, target[sel], window=win,
+                        radial=None if radial is None else radial[sel],
+                        radial_basis=None if rbasis is None else rbasis[sel])[0]
+            return cov
+
+        radial = rbasis = None
+        if getattr(self, "band_limit", False) and min(h, w) >= 16:
+            radial, rbasis, cov = _fit_band(x, mean, basis, coef, cov, support, calib if self.calibrate else None)
         if self.calibrate:
-            C = x.shape[1]
-            target = torch.diagonal(G, dim1=1, dim2=2)[:, :C] / n  # sample variances of the (KL) planes
-            h, w = x.shape[-2:]
-            grid = (max(h, min(4 * h, 256)), max(w, min(4 * w, 256)))
-            # Exact for the synthesis that method "auto" will use: the recursion's stationary field
-            # seen through an h×w window, or the spectral draw on the h×w torus (DC excluded).
-            spec = car_synthesis_method(coef.to(x.dtype).to(torch.float64), support)  # as stored
-            rec = ~spec
-            if bool(rec.any()):
-                cov[rec] = calibrate_noise_cov(coef[rec], cov[rec], support, grid, target[rec], window=(h, w))[0]
-            if bool(spec.any()):
-                cov[spec] = calibrate_noise_cov(coef[spec], cov[spec], support, (h, w), target[spec])[0]
+            cov = calib(cov, radial, rbasis)
         dt = x.dtype
         return CARParams(coef=coef.to(dt), noise_cov=cov.to(dt), mean=mean.to(dt), support=support,
                          basis=None if basis is None else basis.to(dt), shrink=shrink.to(dt),
-                         spectral=self.spectral, beta=fit["beta"])
+                         spectral=self.spectral, beta=fit["beta"], radial=None if radial is None else radial.to(dt),
+                         radial_basis=None if rbasis is None else rbasis.to(dt))
 
     def extra_repr(self) -> str:
         return f"spectral={self.spectral!r}, stabilize={self.stabilize}, tol={self.tol:g}, support={self.support!r}"
+
+
+BAND_ROUNDS = 2
+
+
+def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, coef: torch.Tensor,
+              cov: torch.Tensor, support: Support, calib=None):
+    """The band-limit factor of a CAR fit: ``(radial (B, C, K), radial_basis or None, cov)``.
+
+    Per colour component (the KL basis of the training planes for ``3d``; the model's KL planes
+    for ``pca2d``) the ring gains that make the model's ring powers those of the component's
+    periodic component (:func:`torchbtf.models.sar.fit_radial_gain`, the SAR's, with the same
+    share of the crop's smooth part in the lowest ring), alternated with the variance
+    calibration ``calib`` (it moves the components' powers through the colour coupling).
+    """
+    from .sar import BAND_GRID, BAND_SMOOTH_SHARE, _ring_target, fit_radial_gain
+
+    B, C, H, W = x.shape
+    if basis is None:
+        rbasis = kl_basis(x)[1].to(torch.float64) if C > 1 else None
+        U = rbasis
+    else:  # pca2d: the model's planes are already the KL components
+        rbasis, U = None, basis.to(torch.float64)
+    raw = x.to(torch.float64) - x.to(torch.float64).mean((-2, -1), keepdim=True)
+    if U is not None:
+        raw = torch.einsum("bck,bchw->bkhw", U, raw)
+    z = periodic_component(raw)
+    z = z - z.mean((-2, -1), keepdim=True)
+    extra = raw.pow(2).mean((-2, -1)) - z.pow(2).mean((-2, -1))  # the crop's smooth part
+    tg = _ring_target(z.reshape(B * C, 1, H, W), BAND_SMOOTH_SHARE * extra.reshape(-1))
+    bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
+    _, inv = _det_inv(car_transfer(coef, support, bgrid, half=True))  # (B, h, wr, C, C)
+    if rbasis is not None:  # rows: the colour components
+        inv = torch.einsum("bki,bhwkj->bhwij", rbasis.to(inv.dtype), inv)
+
+    def model(cov):
+        S = torch.einsum("bhwij,bjl,bhwil->bihw", inv, cov.to(inv.dtype), inv.conj()).real
+        return S.reshape(B * C, bgrid[0], -1)
+
+    g = fit_radial_gain(model(cov), bgrid, target=tg).reshape(B, C, -1)
+    for _ in range(BAND_ROUNDS if calib is not None else 0):
+        cov = calib(cov, g, rbasis)
+        g = fit_radial_gain(model(cov), bgrid, target=tg, start=g.reshape(B * C, -1)).reshape(B, C, -1)
+    return g, rbasis, cov
 
 
 # ---------------------------------------------------------------------------- synthesis
@@ -795,7 +894,8 @@ def _guard(z: torch.Tensor, limit: float) -> None:
 
 
 def _stationary_std(params: CARParams) -> torch.Tensor:
-    """Largest marginal standard deviation of the (KL) planes, from the spectral density on a 32² grid."""
+    """Largest marginal standard deviation of the (KL) planes before the band-limit factor (what
+    the recursion itself produces), from the spectral density on a 32² grid."""
     _, inv = _det_inv(car_transfer(params.coef, params.support, (32, 32)))
     S = inv @ params.noise_cov.to(torch.complex128)[:, None, None] @ inv.conj().transpose(-1, -2)
     return torch.diagonal(S.real.mean((1, 2)), dim1=-2, dim2=-1).amax().clamp_min(0).sqrt()
@@ -827,6 +927,9 @@ def _car_spectral(params: CARParams, size: tuple[int, int], generator: torch.Gen
     B, C = params.mean.shape
     dt, dev = params.dtype, params.device
     _, inv = _det_inv(car_transfer(params.coef, params.support, (H, W), half=True))  # (B, H, Wr, C, C)
+    Mr = _radial_filter(params.radial, params.radial_basis, (H, W), half=True)
+    if Mr is not None:
+        inv = Mr.to(inv.dtype) @ inv
     L = torch.linalg.cholesky(params.noise_cov.to(torch.float64)).to(torch.complex128)
     F = inv @ L[:, None, None]
     eps = torch.randn(B, C, H, W, generator=generator, dtype=dt, device=dev)
@@ -877,12 +980,20 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
     if bool(spectral.all()):
         z = _car_spectral(params, (H, W), generator)
     else:
-        He, We = H + margin, W + 2 * margin
+        # With a band-limit factor the recursion also runs a bottom margin: the factor is applied by
+        # FFT on the whole rectangle, whose wrap-around then stays in the discarded margins.
+        bottom = margin if params.radial is not None else 0
+        He, We = H + margin + bottom, W + 2 * margin
         L = torch.linalg.cholesky(params.noise_cov.to(torch.float64)).to(dt)
         eps = torch.randn(B, He, We, C, generator=generator, dtype=dt, device=dev)
         e = (eps @ L.transpose(1, 2)[:, None]).permute(0, 3, 1, 2)
         limit = guard * float(_stationary_std(params))
-        z = car_recursion(params.coef, params.support, e, guard=limit)[:, :, margin:, margin:margin + W]
+        z = car_recursion(params.coef, params.support, e, guard=limit)
+        Mr = _radial_filter(params.radial, params.radial_basis, (He, We), half=True)
+        if Mr is not None:
+            Z = torch.einsum("bhwij,bjhw->bihw", Mr.to(torch.complex128), torch.fft.rfft2(z.to(torch.float64)))
+            z = torch.fft.irfft2(Z, s=(He, We)).to(dt)
+        z = z[:, :, margin:margin + H, margin:margin + W]
         if bool(spectral.any()):  # a mixed batch: the near-unit-root entries from their spectrum
             z = torch.where(spectral[:, None, None, None], _car_spectral(params, (H, W), generator), z)
     if params.basis is not None:
