@@ -12,9 +12,17 @@ Gaussian blur σ = 1.5 px, JPEG quality 60; all re-quantised to 8 bits), are fit
 and synthesized at the exemplar's size with 4 seeds. Per case it measures:
 
 - **std ratio**: per plane (RGB, or grey), the synthesis std over the exemplar's, mean over the
-  seeds; a case's figure is its worst plane (the one farthest from 1);
+  seeds; a case's figure is its worst plane (the one farthest from 1); also counted over 32
+  seeds (the same seeds 0, 1, ... in every case: 4 draws of a field whose power sits in a few
+  low frequencies spread by 5-10 %, and the shared draws move all textures together);
 - **spec** [dB], **W1** [Lab], **ΔE**: :mod:`torchbtf.metrics` distances to the exemplar,
   mean over the seeds;
+- **spec°** [dB]: the same spectrum distance with each image's border treated as it needs: the
+  Moisan periodic component for a crop (the exemplar, the floor's crop, a CAR recursion), none
+  for a torus synthesis (SAR, ms3, GMRF, the CAR's spectral draw, the references), which has
+  no border: Moisan's decomposition of a seamless tile still removes a "smooth part" driven by
+  its first/last row and column differences, a cross of spurious power that on a blurred
+  image's spectrum (55 dB down at Nyquist) lifts the high rings by 2-3 dB;
 - **bytes**: the model as stored: float32 parameter tensors plus the JSON of its supports;
 - **fit** [ms]: median of 3 fits, one thread.
 
@@ -24,7 +32,12 @@ Beside them, two references measured in the same run:
   same version (what natural variation of the material alone gives);
 - **Gaussian limit** (``gauss``): a random-phase synthesis from the periodogram of the
   exemplar's periodic component, the same random phase in every plane: what an
-  unrestricted stationary Gaussian field reaches, the ceiling of SAR/CAR/GMRF.
+  unrestricted stationary Gaussian field reaches, the ceiling of SAR/CAR/GMRF;
+- **Gaussian draw** (``gdraw``): a draw of the stationary Gaussian field whose density *is* that
+  periodogram (complex Gaussian noise instead of a unit-modulus phase): the random-phase
+  reference copies the exemplar's periodogram exactly, a random field's draw has periodogram
+  noise of its own (about 4.3/sqrt(n) dB on a ring of n independent frequencies), so this is
+  the per-draw ceiling of any stationary Gaussian model on the spectrum distance.
 
 Also printed: the SAR fit time on a 256² colour crop (1 thread, median of 7), beside a plain
 ``rfft2`` of the same image measured in the same run.
@@ -64,6 +77,20 @@ LOW, HIGH = 0.9, 1.1
 
 
 # ---------------------------------------------------------------------------- references
+def gaussian_draw(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """A draw of the stationary Gaussian field whose density is the exemplar's periodogram.
+
+    As :func:`random_phase` with the unit-modulus phase replaced by the DFT of white noise over
+    ``sqrt(N)`` (modulus Rayleigh, mean power 1): the same expected periodogram, with the
+    sampling noise every Gaussian field's draw has. Shape: ``(1, C, H, W) -> (1, C, H, W)``.
+    """
+    u = _periodic_component(x.to(torch.float64))
+    mean = u.mean(dim=(-2, -1), keepdim=True)
+    f = torch.fft.fft2(u - mean)
+    noise = torch.randn(x.shape[-2:], generator=generator, dtype=torch.float64)
+    return (torch.fft.ifft2(f * torch.fft.fft2(noise) / math.sqrt(noise.numel())).real + mean).to(x.dtype)
+
+
 def random_phase(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
     """Random-phase synthesis: the exemplar's DFT modulus, one random (Hermitian) phase for all planes.
 
@@ -99,6 +126,14 @@ class Model:
     def sample(self, p, size, generator):
         return self.m.sample(p, size, generator=generator)
 
+    def periodic(self, p) -> bool:
+        """Whether the synthesis is a torus field (a seamless tile: no border to treat)."""
+        if self.name != "car":
+            return True
+        from torchbtf.models.car import car_synthesis_method
+
+        return bool(car_synthesis_method(p.coef.to(torch.float64), p.support).all())
+
     @staticmethod
     def nbytes(p) -> int:
         tensors, meta = p.to_state()
@@ -127,29 +162,49 @@ def _stds(x: torch.Tensor) -> torch.Tensor:
     return x.to(torch.float64).std(dim=(-2, -1)).flatten()
 
 
+def _spec_own(y: torch.Tensor, px: torch.Tensor, periodic: bool) -> float:
+    """Spectrum distance [dB] of ``y`` to the exemplar's profile ``px`` (Moisan window), ``y``'s
+    own border treated as it needs: none for a torus synthesis (see the module docstring)."""
+    py = metrics.radial_power_spectrum(y.clamp(0, 1), px.shape[-1], window="none" if periodic else "periodic")
+    return float(torch.sqrt(((py - px) ** 2).mean(-1)).mean())
+
+
+STD_SEEDS = 32
+
+
 def evaluate(name: str, deg: str, models: list[str], seeds: int) -> dict:
     x = real_texture(name, deg, SIZE, crop=0, dtype=torch.float32)
     other = real_texture(name, deg, SIZE, crop=1, dtype=torch.float32)
     out: dict = {"texture": name, "degradation": deg, "exemplar": x, "planes": x.shape[1]}
+    px = metrics.radial_power_spectrum(x, min(16, SIZE // 4))
     out["floor"] = _metrics(other, x)
-    gs = [random_phase(x, torch.Generator().manual_seed(100 + s)) for s in range(seeds)]
-    g = {k: statistics.fmean(_metrics(y, x)[k] for y in gs) for k in ("spectrum_db", "histogram_w1", "delta_e")}
-    g["std_ratio"] = (torch.stack([_stds(y) for y in gs]).mean(0) / _stds(x)).tolist()
-    out["gauss"], out["gauss_img"] = g, gs[0]
+    out["floor"]["spec_own"] = _spec_own(other, px, False)
+    for ref, draw in (("gauss", random_phase), ("gdraw", gaussian_draw)):
+        gs = [draw(x, torch.Generator().manual_seed(100 + s)) for s in range(seeds)]
+        g = {k: statistics.fmean(_metrics(y, x)[k] for y in gs) for k in ("spectrum_db", "histogram_w1", "delta_e")}
+        g["spec_own"] = statistics.fmean(_spec_own(y, px, True) for y in gs)
+        g["std_ratio"] = (torch.stack([_stds(y) for y in gs]).mean(0) / _stds(x)).tolist()
+        out[ref] = g
+        if ref == "gauss":
+            out["gauss_img"] = gs[0]
     sx = _stds(x)
     for mname in models:
         model = Model(mname)
         try:
             p = model.fit(x)
             t_fit = median_time(lambda model=model: model.fit(x), repeats=3, warmup=0)
-            ys = [model.sample(p, x.shape[-2:], torch.Generator().manual_seed(s)) for s in range(seeds)]
+            ys = [model.sample(p, x.shape[-2:], torch.Generator().manual_seed(s)) for s in range(max(seeds, STD_SEEDS))]
         except (ValueError, RuntimeError) as e:  # an unstable fit is a result too
             out[mname] = {"error": f"{type(e).__name__}: {str(e)[:80]}"}
             continue
+        many, ys = ys, ys[:seeds]
         ms = [_metrics(y, x) for y in ys]
         r = {k: statistics.fmean(m[k] for m in ms) for k in ms[0]}
+        per = model.periodic(p)
+        r["spec_own"] = statistics.fmean(_spec_own(y, px, per) for y in ys)
         ratio = (torch.stack([_stds(y) for y in ys]).mean(0) / sx).tolist()
-        r.update(std_ratio=ratio, bytes=Model.nbytes(p), fit_ms=1e3 * t_fit, img=ys[0])
+        ratio32 = (torch.stack([_stds(y) for y in many]).mean(0) / sx).tolist()
+        r.update(std_ratio=ratio, std_ratio32=ratio32, bytes=Model.nbytes(p), fit_ms=1e3 * t_fit, img=ys[0])
         out[mname] = r
     return out
 
@@ -179,41 +234,49 @@ def summarise(results: list[dict], models: list[str], degs: list[str]) -> tuple[
     rows = []
     for deg in degs:
         rs = [r for r in results if r["degradation"] == deg]
-        for ref in ("floor", "gauss"):
+        for ref in ("floor", "gauss", "gdraw"):
             v = [r[ref] for r in rs]
-            std = "" if ref == "floor" else f"{min(min(r['gauss']['std_ratio']) for r in rs):.2f}–" \
-                f"{max(max(r['gauss']['std_ratio']) for r in rs):.2f}"
-            rows.append([deg, ref, std, "", f"{statistics.median(m['spectrum_db'] for m in v):.2f}",
+            std = "" if ref == "floor" else f"{min(min(r[ref]['std_ratio']) for r in rs):.2f}–" \
+                f"{max(max(r[ref]['std_ratio']) for r in rs):.2f}"
+            rows.append([deg, ref, std, "", "", f"{statistics.median(m['spectrum_db'] for m in v):.2f}",
+                         f"{statistics.median(m['spec_own'] for m in v):.2f}",
                          f"{statistics.median(m['histogram_w1'] for m in v):.2f}",
                          f"{statistics.median(m['delta_e'] for m in v):.2f}", "", ""])
         for m in models:
             ok = [r[m] for r in rs if "error" not in r[m]]
             fails = len(rs) - len(ok)
             if not ok:
-                rows.append([deg, m, "", f"{fails} errors", "", "", "", "", ""])
+                rows.append([deg, m, "", f"{fails} errors", "", "", "", "", "", "", ""])
                 continue
             allr = [v for o in ok for v in o["std_ratio"]]
             out = sum(any(not LOW <= v <= HIGH for v in o["std_ratio"]) for o in ok) + fails
+            out32 = sum(any(not LOW <= v <= HIGH for v in o["std_ratio32"]) for o in ok) + fails
+            r32 = [v for o in ok for v in o["std_ratio32"]]
             rows.append([deg, m, f"{min(allr):.2f}–{max(allr):.2f}", f"{out}/{len(rs)}",
+                         f"{out32}/{len(rs)} ({min(r32):.2f}–{max(r32):.2f})",
                          f"{statistics.median(o['spectrum_db'] for o in ok):.2f}",
+                         f"{statistics.median(o['spec_own'] for o in ok):.2f}",
                          f"{statistics.median(o['histogram_w1'] for o in ok):.2f}",
                          f"{statistics.median(o['delta_e'] for o in ok):.2f}",
                          f"{statistics.median(o['bytes'] for o in ok):.0f} / {max(o['bytes'] for o in ok)}",
                          f"{statistics.median(o['fit_ms'] for o in ok):.1f}"])
     summary = table(rows, ["version", "model", "std ratio range", "cases outside 0.9–1.1",
-                           "median spec [dB]", "median W1", "median ΔE", "bytes med / max", "fit [ms]"])
+                           f"outside, {STD_SEEDS} seeds (range)", "median spec [dB]", "median spec° [dB]",
+                           "median W1", "median ΔE", "bytes med / max", "fit [ms]"])
     rows = []
     for r in results:
         for m in models:
             o = r[m]
             if "error" in o:
-                rows.append([r["texture"], r["degradation"], m, o["error"], "", "", "", "", "", ""])
+                rows.append([r["texture"], r["degradation"], m, o["error"], "", "", "", "", "", "", "", "", ""])
                 continue
             rows.append([r["texture"], r["degradation"], m, f"{worst(o['std_ratio']):.3f}",
-                         f"{o['spectrum_db']:.2f}", f"{o['histogram_w1']:.2f}", f"{o['delta_e']:.2f}",
-                         f"{r['floor']['spectrum_db']:.2f}", f"{r['gauss']['spectrum_db']:.2f}", o["bytes"]])
-    cases = table(rows, ["texture", "version", "model", "worst std ratio", "spec [dB]", "W1", "ΔE",
-                         "floor spec", "gauss spec", "bytes"])
+                         f"{worst(o['std_ratio32']):.3f}",
+                         f"{o['spectrum_db']:.2f}", f"{o['spec_own']:.2f}", f"{o['histogram_w1']:.2f}",
+                         f"{o['delta_e']:.2f}", f"{r['floor']['spectrum_db']:.2f}", f"{r['gauss']['spectrum_db']:.2f}",
+                         f"{r['gdraw']['spectrum_db']:.2f}", o["bytes"]])
+    cases = table(rows, ["texture", "version", "model", "worst std ratio", f"worst, {STD_SEEDS} seeds", "spec [dB]",
+                         "spec° [dB]", "W1", "ΔE", "floor spec", "gauss spec", "gdraw spec", "bytes"])
     return summary, cases
 
 
@@ -311,9 +374,12 @@ def main(argv=None) -> None:
         (f"{len(texs)} textures × {len(degs)} versions, {SIZE}² crops, {seeds} seeds; {machine()}; "
          f"run took {wall:.0f} s (timings under the load of other processes: compare ratios)."), "",
         ("std ratio: per plane synthesis / exemplar std, mean of the seeds (range over all planes and "
-         "textures; a case is outside when any plane is). spec/W1/ΔE: medians over textures of the mean "
-         "over seeds. floor: a disjoint crop of the same material; gauss: random-phase synthesis from the "
-         "exemplar's periodogram (the Gaussian limit)."), "",
+         f"textures; a case is outside when any plane is), also over {STD_SEEDS} seeds. spec/W1/ΔE: medians "
+         "over textures of the mean over seeds; spec°: the spectrum distance with a torus synthesis' "
+         "spectrum taken as it is (no Moisan window: it has no border; module docstring). floor: a disjoint "
+         "crop of the same material; gauss: random-phase synthesis from the exemplar's periodogram (the "
+         "Gaussian limit); gdraw: a Gaussian draw with that periodogram as density (the per-draw ceiling "
+         "of a stationary Gaussian model)."), "",
         summary, "", timing, "", *_notes(), *_before(), "## Per case", "", cases, ""])
     print(text)
     if md:

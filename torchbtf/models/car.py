@@ -738,9 +738,15 @@ class CAREstimator(nn.Module):
                         radial_basis=None if rbasis is None else rbasis[sel])[0]
             return cov
 
+        def calib_round(cov, radial, rbasis):  # the alternation's: the torus of the band grid (cheap)
+            from .sar import BAND_GRID
+
+            size = (min(h, BAND_GRID), min(w, BAND_GRID))
+            return calibrate_noise_cov(coef, cov, support, size, target, radial=radial, radial_basis=rbasis)[0]
+
         radial = rbasis = None
         if getattr(self, "band_limit", False) and min(h, w) >= 16:
-            radial, rbasis, cov = _fit_band(x, mean, basis, coef, cov, support, calib if self.calibrate else None)
+            radial, rbasis, cov = _fit_band(x, mean, basis, coef, cov, support, calib_round if self.calibrate else None)
         if self.calibrate:
             cov = calib(cov, radial, rbasis)
         dt = x.dtype
@@ -763,8 +769,9 @@ def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, c
     Per colour component (the KL basis of the training planes for ``3d``; the model's KL planes
     for ``pca2d``) the ring gains that make the model's ring powers those of the component's
     periodic component (:func:`torchbtf.models.sar.fit_radial_gain`, the SAR's, with the same
-    share of the crop's smooth part in the lowest ring), alternated with the variance
-    calibration ``calib`` (it moves the components' powers through the colour coupling).
+    share of the crop's smooth part in the lowest ring), alternated with a variance
+    calibration ``calib`` (it moves the components' powers through the colour coupling; the
+    exact one for the synthesis method follows in the estimator).
     """
     from .sar import BAND_GRID, BAND_SMOOTH_SHARE, _ring_target, fit_radial_gain
 
