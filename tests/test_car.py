@@ -339,17 +339,20 @@ def test_spectral_method_has_the_model_covariance():
 
 
 def test_band_limit_factor():
-    """The radial band-limit factor (params.radial per colour component) takes a blurred crop's
+    """The colour band-limit factor (params.radial: a C×C matrix per ring) takes a blurred crop's
     spectrum distance from 10-18 dB (docs/real_textures.md, before) under 3 dB; its variance
     stays calibrated, both by the spectral draw and by the (filtered) recursion, and it
-    round-trips through the state dict."""
+    round-trips through the state dict. On a colour crop whose planes' coherence the CAR's
+    coupling misses (immunohistochemistry 64²: L/a/b 0.96 / 3.21 / 3.57 dB with per-component
+    gains, measured) the ring matrices match the cross-spectra (1.00 / 0.84 / 1.01): every Lab
+    channel within 1.5 dB."""
     from torchbtf.metrics import power_spectrum_distance
     from torchbtf.textures import real_texture
 
     x = real_texture("hubble_deep_field", "blur", 64)
     p = CAREstimator(stabilize=True)(x)
     q = CAREstimator(stabilize=True, band_limit=False)(x)
-    assert p.radial.shape == (1, 3, 17) and p.radial_basis.shape == (1, 3, 3) and q.radial is None
+    assert p.radial.shape == (1, 17, 3, 3) and q.radial is None
     ys = torch.cat([car_synthesize(p, (64, 64), generator=_gen(s)) for s in range(4)])
     zs = torch.cat([car_synthesize(q, (64, 64), generator=_gen(s)) for s in range(4)])
     with_f = float(power_spectrum_distance(ys.clamp(0, 1), x.expand_as(ys)).mean())
@@ -357,7 +360,7 @@ def test_band_limit_factor():
     assert with_f < 3.0 and without > 3 * with_f, (with_f, without)
     tensors, meta = p.to_state()
     back = CARParams.from_state(tensors, meta)
-    assert torch.equal(back.radial, p.radial) and torch.equal(back.radial_basis, p.radial_basis)
+    assert torch.equal(back.radial, p.radial)
     # The recursion with the factor (applied by FFT on the rectangle with margins on all sides):
     # a well-behaved native fit, its variance against the factored density on a large grid.
     n = real_texture("gravel", "native", 64)
@@ -367,4 +370,9 @@ def test_band_limit_factor():
     S = r.spectral_density((256, 256)).real.mean((1, 2)).diagonal(dim1=-2, dim2=-1)
     torch.testing.assert_close(big.var((-2, -1)).mean(0, keepdim=True), S, rtol=0.1, atol=0)
     with pytest.raises(ValueError, match="radial"):
-        CARParams(coef=p.coef, noise_cov=p.noise_cov, mean=p.mean, support=p.support, radial=p.radial[..., :3])
+        CARParams(coef=p.coef, noise_cov=p.noise_cov, mean=p.mean, support=p.support, radial=p.radial[:, :5])
+    c = real_texture("immunohistochemistry", "native", 64)
+    pc = CAREstimator(stabilize=True)(c)
+    ys = torch.cat([car_synthesize(pc, (64, 64), generator=_gen(50 + s)) for s in range(4)])
+    per = power_spectrum_distance(ys.clamp(0, 1), c.expand_as(ys), per_channel=True).mean(0)
+    assert float(per.max()) < 1.5, per

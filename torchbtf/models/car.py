@@ -249,23 +249,30 @@ def _validity(coef: torch.Tensor, support: Support, size=CHECK_GRID) -> tuple[to
     return _det_grid(coef, support, size)(1.0), _spectral_radius(coef, support)
 
 
-def _radial_filter(radial: torch.Tensor | None, basis: torch.Tensor | None, size, half: bool = False
-                   ) -> torch.Tensor | None:
-    """The band-limit factor ``M = U diag(sqrt g(|f|)) Uᵀ`` (``U = basis``; ``diag(sqrt g)`` without
-    one) on the grid of ``size``: real ``(B, H, W, C, C)`` (``W // 2 + 1`` columns with ``half``), or None."""
+def _radial_filter(radial: torch.Tensor | None, size, half: bool = False) -> torch.Tensor | None:
+    """The colour band-limit factor ``M(|f|)`` on the grid of ``size``: real ``(B, H, W, C, C)``
+    (``W // 2 + 1`` columns with ``half``), or None.
+
+    ``radial (B, K, C, C)`` holds ``M`` at :data:`torchbtf.models.sar.RADIAL_NODES`; in between it
+    is interpolated linearly in ``|f|`` (a convex combination: ``M S Mᵀ`` stays a density) and held
+    constant outside, as :func:`torchbtf.models.sar.radial_gain` does for the SAR's gains.
+    """
     if radial is None:
         return None
-    from .sar import radial_gain
+    from .sar import RADIAL_RINGS
 
     H, W = size
     dev = radial.device
+    K = radial.shape[1]
     f1 = torch.fft.fftfreq(H, dtype=torch.float64, device=dev)
     f2 = (torch.fft.rfftfreq if half else torch.fft.fftfreq)(W, dtype=torch.float64, device=dev)
-    amp = radial_gain(radial.to(torch.float64), torch.sqrt(f1[:, None] ** 2 + f2[None, :] ** 2)).sqrt()  # (B, C, H, W')
-    if basis is None:
-        return torch.diag_embed(amp.permute(0, 2, 3, 1))
-    U = basis.to(torch.float64)
-    return torch.einsum("bik,bkhw,bjk->bhwij", U, amp, U)
+    f = torch.sqrt(f1[:, None] ** 2 + f2[None, :] ** 2)
+    pos = (f * (2 * RADIAL_RINGS) - 0.5).clamp(0, K - 1)
+    lo = pos.floor().long().clamp(max=K - 1)
+    hi = (lo + 1).clamp(max=K - 1)
+    t = (pos - lo)[None, :, :, None, None]
+    R = radial.to(torch.float64)
+    return R[:, lo] * (1 - t) + R[:, hi] * t
 
 
 def _fejer(n: int, L: int, device) -> torch.Tensor:
@@ -277,8 +284,8 @@ def _fejer(n: int, L: int, device) -> torch.Tensor:
 
 
 def calibrate_noise_cov(coef: torch.Tensor, cov: torch.Tensor, support: Support, size,
-                        target: torch.Tensor, iters: int = 30, window=None, radial: torch.Tensor | None = None,
-                        radial_basis: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+                        target: torch.Tensor, iters: int = 30, window=None, radial: torch.Tensor | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
     """Scale the noise covariance, ``Σ → D Σ D`` with ``D`` diagonal positive, so that the
     implied variance of every plane equals ``target``.
 
@@ -289,7 +296,7 @@ def calibrate_noise_cov(coef: torch.Tensor, cov: torch.Tensor, support: Support,
     long margin gives. It is quadratic in ``D``; ``D`` is found
     by the fixed-point ``D_i ← D_i sqrt(target_i / implied_i)`` (exact for a diagonal ``Σ``
     in one step; the colour correlations of ``Σ`` are kept). Returns ``(Σ, relative error of
-    the implied variance (B, C))``, float64. ``radial``, ``radial_basis``: the band-limit factor
+    the implied variance (B, C))``, float64. ``radial``: the band-limit factor
     (:class:`CARParams`), ``B_t^{-1} → M_t B_t^{-1}``.
 
     Shape:
@@ -297,7 +304,7 @@ def calibrate_noise_cov(coef: torch.Tensor, cov: torch.Tensor, support: Support,
     """
     H, W = check_size(size)
     _, inv = _det_inv(car_transfer(coef, support, (H, W)))  # (B, H, W, C, C)
-    Mr = _radial_filter(radial, radial_basis, (H, W))
+    Mr = _radial_filter(radial, (H, W))
     if Mr is not None:
         inv = Mr.to(inv.dtype) @ inv
     if window is None:
@@ -393,13 +400,13 @@ class CARParams(FactorParams):
         ``"3d"`` or ``"pca2d"``.
     beta : float or None
         Posterior degrees of freedom ``β = β0 + n − 1`` of the Bayesian estimate.
-    radial : Tensor ``(B, C, K)`` or None
-        Band-limit factor: a radial power gain [dB] per colour component at
-        :data:`torchbtf.models.sar.RADIAL_NODES` (cycles/pixel). The field is ``M Y`` with
-        ``M(f) = U diag(sqrt g(|f|)) Uᵀ`` (``U = radial_basis``; per KL plane for ``pca2d``): the
-        MTF of a band-limited image. None: no factor.
-    radial_basis : Tensor ``(B, C, C)`` or None
-        The colour components of ``radial`` (KL basis of the training planes, ``3d`` only).
+    radial : Tensor ``(B, K, C, C)`` or None
+        Colour band-limit factor: the field is ``M(|f|) Y`` with a real ``C × C`` matrix ``M`` at
+        each of the :data:`torchbtf.models.sar.RADIAL_NODES` (cycles/pixel; the 16 rings of
+        :func:`torchbtf.metrics.power_spectrum_distance` and the corners), interpolated in
+        ``|f|`` (:func:`_radial_filter`; on the KL planes for ``pca2d``): the MTF of a
+        band-limited image and the colour coherence per ring, which the CAR's own colour
+        coupling does not follow. None: no factor.
 
     Examples
     --------
@@ -418,7 +425,6 @@ class CARParams(FactorParams):
     spectral: str = "3d"
     beta: float | None = None
     radial: torch.Tensor | None = None
-    radial_basis: torch.Tensor | None = None
 
     def __post_init__(self):
         _check_causal(self.support)
@@ -442,10 +448,8 @@ class CARParams(FactorParams):
         if self.radial is not None:
             from .sar import RADIAL_NODES
 
-            if tuple(self.radial.shape) != (B, C, len(RADIAL_NODES)):
-                raise ValueError(f"radial must be ({B}, {C}, {len(RADIAL_NODES)}), got {tuple(self.radial.shape)}")
-        if self.radial_basis is not None and (self.radial is None or tuple(self.radial_basis.shape) != (B, C, C)):
-            raise ValueError(f"radial_basis must be ({B}, {C}, {C}) and needs radial")
+            if tuple(self.radial.shape) != (B, len(RADIAL_NODES), C, C):
+                raise ValueError(f"radial must be ({B}, {len(RADIAL_NODES)}, {C}, {C}), got {tuple(self.radial.shape)}")
 
     @property
     def channels(self) -> int:
@@ -484,7 +488,7 @@ class CARParams(FactorParams):
     def spectral_density(self, size) -> torch.Tensor:
         """``S_t = B_t^{-1} Σ B_t^{-H}`` (rotated back by the KL basis for ``pca2d``), ``(B, H, W, C, C)``."""
         _, inv = _det_inv(self.transfer(size))
-        Mr = _radial_filter(self.radial, self.radial_basis, check_size(size))
+        Mr = _radial_filter(self.radial, check_size(size))
         if Mr is not None:
             inv = Mr.to(inv.dtype) @ inv
         S = inv @ self.noise_cov.to(torch.complex128)[:, None, None] @ inv.conj().transpose(-1, -2)
@@ -728,32 +732,29 @@ class CAREstimator(nn.Module):
         spec = car_synthesis_method(coef.to(x.dtype).to(torch.float64), support)  # as stored
         rec = ~spec
 
-        def calib(cov, radial, rbasis):
+        def calib(cov, radial):
             cov = cov.clone()
             for sel, size, win in ((rec, grid, (h, w)), (spec, (h, w), None)):
                 if bool(sel.any()):
-                    cov[sel] = calibrate_noise_cov(
-                        coef[sel], cov[sel], support, size, target[sel], window=win,
-                        radial=None if radial is None else radial[sel],
-                        radial_basis=None if rbasis is None else rbasis[sel])[0]
+                    cov[sel] = calibrate_noise_cov(coef[sel], cov[sel], support, size, target[sel], window=win,
+                                                   radial=None if radial is None else radial[sel])[0]
             return cov
 
-        def calib_round(cov, radial, rbasis):  # the alternation's: the torus of the band grid (cheap)
+        def calib_round(cov, radial):  # the alternation's: the torus of the band grid (cheap)
             from .sar import BAND_GRID
 
             size = (min(h, BAND_GRID), min(w, BAND_GRID))
-            return calibrate_noise_cov(coef, cov, support, size, target, radial=radial, radial_basis=rbasis)[0]
+            return calibrate_noise_cov(coef, cov, support, size, target, radial=radial)[0]
 
-        radial = rbasis = None
+        radial = None
         if getattr(self, "band_limit", False) and min(h, w) >= 16:
-            radial, rbasis, cov = _fit_band(x, mean, basis, coef, cov, support, calib_round if self.calibrate else None)
+            radial, cov = _fit_band(x, mean, basis, coef, cov, support, calib_round if self.calibrate else None)
         if self.calibrate:
-            cov = calib(cov, radial, rbasis)
+            cov = calib(cov, radial)
         dt = x.dtype
         return CARParams(coef=coef.to(dt), noise_cov=cov.to(dt), mean=mean.to(dt), support=support,
                          basis=None if basis is None else basis.to(dt), shrink=shrink.to(dt),
-                         spectral=self.spectral, beta=fit["beta"], radial=None if radial is None else radial.to(dt),
-                         radial_basis=None if rbasis is None else rbasis.to(dt))
+                         spectral=self.spectral, beta=fit["beta"], radial=None if radial is None else radial.to(dt))
 
     def extra_repr(self) -> str:
         return f"spectral={self.spectral!r}, stabilize={self.stabilize}, tol={self.tol:g}, support={self.support!r}"
@@ -762,46 +763,74 @@ class CAREstimator(nn.Module):
 BAND_ROUNDS = 2
 
 
-def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, coef: torch.Tensor,
-              cov: torch.Tensor, support: Support, calib=None):
-    """The band-limit factor of a CAR fit: ``(radial (B, C, K), radial_basis or None, cov)``.
+def _sym_sqrt(A: torch.Tensor, inverse: bool = False) -> torch.Tensor:
+    """``A^{±1/2}`` of symmetric PSD ``(..., C, C)`` (eigenvalues floored at 1e-12 of the largest)."""
+    e, V = torch.linalg.eigh(0.5 * (A + A.transpose(-1, -2)))
+    e = e.clamp_min(1e-12 * e.amax(-1, keepdim=True).clamp_min(1e-300))
+    return (V * (e.rsqrt() if inverse else e.sqrt())[..., None, :]) @ V.transpose(-1, -2)
 
-    Per colour component (the KL basis of the training planes for ``3d``; the model's KL planes
-    for ``pca2d``) the ring gains that make the model's ring powers those of the component's
-    periodic component (:func:`torchbtf.models.sar.fit_radial_gain`, the SAR's, with the same
-    share of the crop's smooth part in the lowest ring), alternated with a variance
-    calibration ``calib`` (it moves the components' powers through the colour coupling; the
-    exact one for the synthesis method follows in the estimator).
+
+def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, coef: torch.Tensor,
+              cov: torch.Tensor, support: Support, calib=None, iters: int = 6):
+    """The colour band-limit factor of a CAR fit: ``(radial (B, K, C, C), cov)``.
+
+    Per ring of :func:`torchbtf.models.sar._ring_index` (the metric's 16 rings and the corners) the
+    target is the ring mean of the real cross-periodogram ``Re(Ẑ_i Ẑ_j*) / N`` of the planes'
+    periodic components (the KL planes for ``pca2d``) plus, in the lowest ring, the same share
+    :data:`torchbtf.models.sar.BAND_SMOOTH_SHARE` of the crop's smooth-part covariance as the
+    SAR. Fixed point on the node matrices: ``M_k ← X_k M_k`` with ``X_k`` the symmetric solution of
+    ``X S_k X = T_k`` (``S_k``: the ring mean of ``M S Mᵀ``, ``X = S^{-1/2}(S^{1/2} T S^{1/2})^{1/2}
+    S^{-1/2}``), exact for a density constant over a ring; alternated with a variance calibration
+    ``calib`` (the exact one for the synthesis method follows in the estimator).
     """
-    from .sar import BAND_GRID, BAND_SMOOTH_SHARE, _ring_target, fit_radial_gain
+    from .sar import (
+        BAND_GRID,
+        BAND_SMOOTH_SHARE,
+        RADIAL_NODES,
+        _radial_freq,
+        _ring_index,
+    )
 
     B, C, H, W = x.shape
-    if basis is None:
-        rbasis = kl_basis(x)[1].to(torch.float64) if C > 1 else None
-        U = rbasis
-    else:  # pca2d: the model's planes are already the KL components
-        rbasis, U = None, basis.to(torch.float64)
+    K = len(RADIAL_NODES)
     raw = x.to(torch.float64) - x.to(torch.float64).mean((-2, -1), keepdim=True)
-    if U is not None:
-        raw = torch.einsum("bck,bchw->bkhw", U, raw)
+    if basis is not None:  # pca2d: the model's planes are the KL components
+        raw = torch.einsum("bck,bchw->bkhw", basis.to(torch.float64), raw)
     z = periodic_component(raw)
     z = z - z.mean((-2, -1), keepdim=True)
-    extra = raw.pow(2).mean((-2, -1)) - z.pow(2).mean((-2, -1))  # the crop's smooth part
-    tg = _ring_target(z.reshape(B * C, 1, H, W), BAND_SMOOTH_SHARE * extra.reshape(-1))
+
+    def ring_means(P, size):  # P (B, h, wr, C, C) on the rfft half grid of size -> (B, K, C, C), weights
+        idx, wt = _ring_index(_radial_freq(size, P.device), size[1])
+        ok = idx >= 0
+        i, ww = idx[ok], wt[ok]
+        wsum = torch.zeros(K, dtype=torch.float64, device=P.device).index_add_(0, i, ww)
+        sums = torch.zeros(B, K, *P.shape[-2:], dtype=torch.float64, device=P.device)
+        sums.index_add_(1, i, P[:, ok] * ww[None, :, None, None])
+        return sums / wsum.clamp_min(1e-300)[None, :, None, None], wsum
+
+    Z = torch.fft.rfft2(z)
+    T, tw = ring_means(torch.einsum("bihw,bjhw->bhwij", Z, Z.conj()).real / (H * W), (H, W))
+    smooth = (torch.einsum("bihw,bjhw->bij", raw, raw) - torch.einsum("bihw,bjhw->bij", z, z)) / (H * W)
+    T[:, 0] += BAND_SMOOTH_SHARE * smooth * (H * W) / tw[0].clamp_min(1e-300)
     bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
     _, inv = _det_inv(car_transfer(coef, support, bgrid, half=True))  # (B, h, wr, C, C)
-    if rbasis is not None:  # rows: the colour components
-        inv = torch.einsum("bki,bhwkj->bhwij", rbasis.to(inv.dtype), inv)
-
-    def model(cov):
-        S = torch.einsum("bhwij,bjl,bhwil->bihw", inv, cov.to(inv.dtype), inv.conj()).real
-        return S.reshape(B * C, bgrid[0], -1)
-
-    g = fit_radial_gain(model(cov), bgrid, target=tg).reshape(B, C, -1)
-    for _ in range(BAND_ROUNDS if calib is not None else 0):
-        cov = calib(cov, g, rbasis)
-        g = fit_radial_gain(model(cov), bgrid, target=tg, start=g.reshape(B * C, -1)).reshape(B, C, -1)
-    return g, rbasis, cov
+    valid = (tw > 0) & (ring_means(inv.real[..., :1, :1], bgrid)[1] > 0)
+    Rt = T.new_zeros(B, K, C, C) + torch.eye(C, dtype=torch.float64, device=T.device)
+    for r in range(1 + (BAND_ROUNDS if calib is not None else 0)):
+        if r:
+            cov = calib(cov, Rt)
+        Fm = inv @ torch.linalg.cholesky(cov.to(torch.float64)).to(inv.dtype)[:, None, None]
+        for _ in range(iters):
+            G = _radial_filter(Rt, bgrid, half=True).to(Fm.dtype) @ Fm
+            S, _ = ring_means((G @ G.conj().transpose(-1, -2)).real, bgrid)
+            Sh, Si = _sym_sqrt(S), _sym_sqrt(S, inverse=True)
+            X = Si @ _sym_sqrt(Sh @ T @ Sh) @ Si
+            Rt = torch.where(valid[None, :, None, None], X @ Rt, Rt)
+    if not bool(valid.all()):  # rings with no frequency (small images): the nearest fitted node's
+        k = torch.arange(K, device=Rt.device)
+        vk = k[valid]
+        Rt = Rt[:, vk[(k[:, None] - vk[None, :]).abs().argmin(1)]] if vk.numel() else torch.eye(C).expand_as(Rt)
+    return Rt, cov
 
 
 # ---------------------------------------------------------------------------- synthesis
@@ -934,7 +963,7 @@ def _car_spectral(params: CARParams, size: tuple[int, int], generator: torch.Gen
     B, C = params.mean.shape
     dt, dev = params.dtype, params.device
     _, inv = _det_inv(car_transfer(params.coef, params.support, (H, W), half=True))  # (B, H, Wr, C, C)
-    Mr = _radial_filter(params.radial, params.radial_basis, (H, W), half=True)
+    Mr = _radial_filter(params.radial, (H, W), half=True)
     if Mr is not None:
         inv = Mr.to(inv.dtype) @ inv
     L = torch.linalg.cholesky(params.noise_cov.to(torch.float64)).to(torch.complex128)
@@ -996,7 +1025,7 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
         e = (eps @ L.transpose(1, 2)[:, None]).permute(0, 3, 1, 2)
         limit = guard * float(_stationary_std(params))
         z = car_recursion(params.coef, params.support, e, guard=limit)
-        Mr = _radial_filter(params.radial, params.radial_basis, (He, We), half=True)
+        Mr = _radial_filter(params.radial, (He, We), half=True)
         if Mr is not None:
             Z = torch.einsum("bhwij,bjhw->bihw", Mr.to(torch.complex128), torch.fft.rfft2(z.to(torch.float64)))
             z = torch.fft.irfft2(Z, s=(He, We)).to(dt)
