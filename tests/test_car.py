@@ -344,7 +344,7 @@ def test_band_limit_factor():
     stays calibrated, both by the spectral draw and by the (filtered) recursion, and it
     round-trips through the state dict. On a colour crop whose planes' coherence the CAR's
     coupling misses (immunohistochemistry 64²: L/a/b 0.96 / 3.21 / 3.57 dB with per-component
-    gains, measured) the ring matrices match the cross-spectra (1.00 / 0.84 / 1.01): every Lab
+    gains, measured) the ring matrices match the cross-spectra (1.00 / 0.86 / 1.03): every Lab
     channel within 1.5 dB."""
     from torchbtf.metrics import power_spectrum_distance
     from torchbtf.textures import real_texture

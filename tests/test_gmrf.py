@@ -194,22 +194,25 @@ def test_collinear_planes_give_a_clear_error():
 
 def test_band_limit_factor_on_a_blurred_photograph():
     """A blurred photograph loses 30-90 dB towards Nyquist, which a 3-neighbour GMRF cannot
-    follow (median spectrum distance 21 dB on docs/real_textures.md's blurred crops); the radial
-    factor brings this crop's distance to its periodic component under 3 dB and keeps the
-    calibrated variance exact (implied = sample variance of every KL plane) and the std of 16
-    draws within 5 %; old params (no factor) still synthesize and round-trip."""
+    follow (median spectrum distance 21 dB on docs/real_textures.md's blurred crops); the colour
+    band-limit factor (a matrix per ring on the KL planes) brings this crop's distance under
+    3 dB and keeps the calibrated variance exact (implied = sample variance of every colour
+    plane) and the std of 16 draws within 5 %; old params (no factor) still synthesize and
+    round-trip."""
     from torchbtf.metrics import power_spectrum_distance
-    from torchbtf.models.gmrf import _kl_variances
+    from torchbtf.models.gmrf import _band_matrix
     from torchbtf.models.spectral import half_weights
     from torchbtf.textures import real_texture
 
     x = real_texture("hubble_deep_field", "blur", 64)
     p = GMRFEstimator(stabilize=True)(x)
     q = GMRFEstimator(stabilize=True, band_limit=False)(x)
-    assert p.radial.shape == (1, 3, 17) and q.radial is None
-    S = p.spectral_density((64, 64)) * half_weights(64, x.device)
+    assert p.radial.shape == (1, 17, 3, 3) and q.radial is None
+    S = p.sigma2[..., None, None] / p.denominator((64, 64)) * half_weights(64, x.device)  # (B, C, H, Wr)
     S[..., 0, 0] = 0
-    torch.testing.assert_close(S.sum((-2, -1)) / 64 ** 2, _kl_variances(x, p.mean, p.basis), rtol=1e-9, atol=0)
+    UM = torch.einsum("bci,bhwij->bhwcj", p.basis, _band_matrix(p.radial, (64, 64)))
+    implied = torch.einsum("bhwcj,bjhw->bc", UM ** 2, S) / 64 ** 2
+    torch.testing.assert_close(implied, x.var((-2, -1), correction=0), rtol=1e-9, atol=0)
     ys = torch.cat([gmrf_synthesize(p, (64, 64), torch.Generator().manual_seed(s)) for s in range(16)])
     ratio = ys.std((-2, -1)).mean(0) / x.std((-2, -1))[0]
     torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=0.05, rtol=0)
@@ -221,4 +224,4 @@ def test_band_limit_factor_on_a_blurred_photograph():
     assert torch.equal(GMRFParams.from_state(tensors, meta).radial, p.radial)
     with pytest.raises(ValueError, match="radial"):
         GMRFParams(coef=p.coef, sigma2=p.sigma2, mean=p.mean, support=p.support, basis=p.basis,
-                   radial=p.radial[..., :5])
+                   radial=p.radial[:, :5])

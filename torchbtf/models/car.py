@@ -42,6 +42,7 @@ __all__ = [
     "car_synthesis_method",
     "car_synthesize",
     "car_transfer",
+    "fit_colour_band",
     "wavefront_slope",
 ]
 
@@ -740,17 +741,22 @@ class CAREstimator(nn.Module):
                                                    radial=None if radial is None else radial[sel])[0]
             return cov
 
-        def calib_round(cov, radial):  # the alternation's: the torus of the band grid (cheap)
-            from .sar import BAND_GRID
-
-            size = (min(h, BAND_GRID), min(w, BAND_GRID))
-            return calibrate_noise_cov(coef, cov, support, size, target, radial=radial)[0]
-
         radial = None
         if getattr(self, "band_limit", False) and min(h, w) >= 16:
-            radial, cov = _fit_band(x, mean, basis, coef, cov, support, calib_round if self.calibrate else None)
-        if self.calibrate:
-            cov = calib(cov, radial)
+            radial = _fit_band(x, mean, basis, coef, cov, support)
+        if self.calibrate and radial is None:
+            cov = calib(cov, None)
+        elif self.calibrate:
+            # With the factor, one amplitude per plane folded into its rows (D M): exact, always
+            # feasible, and it keeps the fitted ring cross-spectra's coherence (a D Σ D on the noise
+            # would move it through the CAR's coupling).
+            err = torch.zeros_like(target)
+            for sel, size, win in ((rec, grid, (h, w)), (spec, (h, w), None)):
+                if bool(sel.any()):
+                    err[sel] = calibrate_noise_cov(coef[sel], cov[sel], support, size, target[sel], iters=0,
+                                                   window=win, radial=radial[sel])[1]
+            d = torch.where(target > 0, (1 + err).clamp_min(1e-300).rsqrt(), torch.ones_like(err))
+            radial = d[:, None, :, None] * radial
         dt = x.dtype
         return CARParams(coef=coef.to(dt), noise_cov=cov.to(dt), mean=mean.to(dt), support=support,
                          basis=None if basis is None else basis.to(dt), shrink=shrink.to(dt),
@@ -760,28 +766,31 @@ class CAREstimator(nn.Module):
         return f"spectral={self.spectral!r}, stabilize={self.stabilize}, tol={self.tol:g}, support={self.support!r}"
 
 
-BAND_ROUNDS = 2
-
-
 def _sym_sqrt(A: torch.Tensor, inverse: bool = False) -> torch.Tensor:
-    """``A^{±1/2}`` of symmetric PSD ``(..., C, C)`` (eigenvalues floored at 1e-12 of the largest)."""
-    e, V = torch.linalg.eigh(0.5 * (A + A.transpose(-1, -2)))
+    """``A^{±1/2}`` of symmetric PSD ``(..., C, C)`` (eigenvalues floored at 1e-12 of the largest).
+
+    Normalised by the trace first (eigh of a badly scaled matrix may not converge)."""
+    tr = torch.diagonal(A, dim1=-2, dim2=-1).sum(-1).abs().clamp_min(1e-300)[..., None, None]
+    e, V = torch.linalg.eigh(torch.nan_to_num(0.5 * (A + A.transpose(-1, -2)) / tr))
     e = e.clamp_min(1e-12 * e.amax(-1, keepdim=True).clamp_min(1e-300))
-    return (V * (e.rsqrt() if inverse else e.sqrt())[..., None, :]) @ V.transpose(-1, -2)
+    return (V * (e.rsqrt() if inverse else e.sqrt())[..., None, :]) @ V.transpose(-1, -2) * tr.rsqrt().pow(1 if inverse else -1)
 
 
-def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, coef: torch.Tensor,
-              cov: torch.Tensor, support: Support, calib=None, iters: int = 6):
-    """The colour band-limit factor of a CAR fit: ``(radial (B, K, C, C), cov)``.
+def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8) -> torch.Tensor:
+    """The colour band-limit factor ``radial (B, K, C, C)`` of a model with synthesis filter ``Fm``.
+
+    ``raw (B, C, H, W)``: the zero-mean training planes; ``Fm``: the model's synthesis filter
+    ``F`` (``F Fᴴ`` its density) on the rfft half grid of the band grid
+    ``(min(H, 96), min(W, 96))``, complex ``(B, h, wr, C, C)``.
 
     Per ring of :func:`torchbtf.models.sar._ring_index` (the metric's 16 rings and the corners) the
-    target is the ring mean of the real cross-periodogram ``Re(Ẑ_i Ẑ_j*) / N`` of the planes'
-    periodic components (the KL planes for ``pca2d``) plus, in the lowest ring, the same share
-    :data:`torchbtf.models.sar.BAND_SMOOTH_SHARE` of the crop's smooth-part covariance as the
-    SAR. Fixed point on the node matrices: ``M_k ← X_k M_k`` with ``X_k`` the symmetric solution of
-    ``X S_k X = T_k`` (``S_k``: the ring mean of ``M S Mᵀ``, ``X = S^{-1/2}(S^{1/2} T S^{1/2})^{1/2}
-    S^{-1/2}``), exact for a density constant over a ring; alternated with a variance calibration
-    ``calib`` (the exact one for the synthesis method follows in the estimator).
+    target ``T_k`` is the ring mean of the real cross-periodogram ``Re(Ẑ_i Ẑ_j*) / N`` of the
+    planes' periodic components plus, in the lowest ring, the share
+    :data:`torchbtf.models.sar.BAND_SMOOTH_SHARE` of the crop's smooth-part covariance (as the
+    SAR's gains). Fixed point on the node matrices: ``M_k ← X_k M_k`` with ``X_k`` the
+    symmetric solution of ``X S_k X = T_k`` (``S_k``: the ring mean of ``M F Fᴴ Mᵀ``,
+    ``X = S^{-1/2}(S^{1/2} T S^{1/2})^{1/2} S^{-1/2}``), exact for a density constant over a ring.
+    The estimators then fold one amplitude per plane into the rows (the exact variance).
     """
     from .sar import (
         BAND_GRID,
@@ -791,11 +800,9 @@ def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, c
         _ring_index,
     )
 
-    B, C, H, W = x.shape
+    B, C, H, W = raw.shape
     K = len(RADIAL_NODES)
-    raw = x.to(torch.float64) - x.to(torch.float64).mean((-2, -1), keepdim=True)
-    if basis is not None:  # pca2d: the model's planes are the KL components
-        raw = torch.einsum("bck,bchw->bkhw", basis.to(torch.float64), raw)
+    raw = raw.to(torch.float64)
     z = periodic_component(raw)
     z = z - z.mean((-2, -1), keepdim=True)
 
@@ -804,7 +811,7 @@ def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, c
         ok = idx >= 0
         i, ww = idx[ok], wt[ok]
         wsum = torch.zeros(K, dtype=torch.float64, device=P.device).index_add_(0, i, ww)
-        sums = torch.zeros(B, K, *P.shape[-2:], dtype=torch.float64, device=P.device)
+        sums = torch.zeros(P.shape[0], K, *P.shape[-2:], dtype=torch.float64, device=P.device)
         sums.index_add_(1, i, P[:, ok] * ww[None, :, None, None])
         return sums / wsum.clamp_min(1e-300)[None, :, None, None], wsum
 
@@ -813,24 +820,35 @@ def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, c
     smooth = (torch.einsum("bihw,bjhw->bij", raw, raw) - torch.einsum("bihw,bjhw->bij", z, z)) / (H * W)
     T[:, 0] += BAND_SMOOTH_SHARE * smooth * (H * W) / tw[0].clamp_min(1e-300)
     bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
-    _, inv = _det_inv(car_transfer(coef, support, bgrid, half=True))  # (B, h, wr, C, C)
-    valid = (tw > 0) & (ring_means(inv.real[..., :1, :1], bgrid)[1] > 0)
+    valid = (tw > 0) & (ring_means(torch.zeros(1, bgrid[0], bgrid[1] // 2 + 1, 1, 1, dtype=torch.float64,
+                                               device=raw.device), bgrid)[1] > 0)
     Rt = T.new_zeros(B, K, C, C) + torch.eye(C, dtype=torch.float64, device=T.device)
-    for r in range(1 + (BAND_ROUNDS if calib is not None else 0)):
-        if r:
-            cov = calib(cov, Rt)
-        Fm = inv @ torch.linalg.cholesky(cov.to(torch.float64)).to(inv.dtype)[:, None, None]
-        for _ in range(iters):
-            G = _radial_filter(Rt, bgrid, half=True).to(Fm.dtype) @ Fm
-            S, _ = ring_means((G @ G.conj().transpose(-1, -2)).real, bgrid)
-            Sh, Si = _sym_sqrt(S), _sym_sqrt(S, inverse=True)
-            X = Si @ _sym_sqrt(Sh @ T @ Sh) @ Si
-            Rt = torch.where(valid[None, :, None, None], X @ Rt, Rt)
+    for _ in range(iters):
+        G = _radial_filter(Rt, bgrid, half=True).to(Fm.dtype) @ Fm
+        S, _ = ring_means((G @ G.conj().transpose(-1, -2)).real, bgrid)
+        Sh, Si = _sym_sqrt(S), _sym_sqrt(S, inverse=True)
+        X = Si @ _sym_sqrt(Sh @ T @ Sh) @ Si
+        Rt = torch.where(valid[None, :, None, None], X @ Rt, Rt)
     if not bool(valid.all()):  # rings with no frequency (small images): the nearest fitted node's
         k = torch.arange(K, device=Rt.device)
         vk = k[valid]
         Rt = Rt[:, vk[(k[:, None] - vk[None, :]).abs().argmin(1)]] if vk.numel() else torch.eye(C).expand_as(Rt)
-    return Rt, cov
+    return Rt
+
+
+def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, coef: torch.Tensor,
+              cov: torch.Tensor, support: Support) -> torch.Tensor:
+    """The CAR's colour band-limit factor (:func:`fit_colour_band`) ``(B, K, C, C)``, on the colour
+    planes (``3d``) or the KL planes (``pca2d``)."""
+    from .sar import BAND_GRID
+
+    H, W = x.shape[-2:]
+    raw = x.to(torch.float64) - x.to(torch.float64).mean((-2, -1), keepdim=True)
+    if basis is not None:  # pca2d: the model's planes are the KL components
+        raw = torch.einsum("bck,bchw->bkhw", basis.to(torch.float64), raw)
+    _, inv = _det_inv(car_transfer(coef, support, (min(H, BAND_GRID), min(W, BAND_GRID)), half=True))
+
+    return fit_colour_band(raw, inv @ torch.linalg.cholesky(cov.to(torch.float64)).to(inv.dtype)[:, None, None])
 
 
 # ---------------------------------------------------------------------------- synthesis

@@ -37,7 +37,7 @@ from .base import (
     check_texture,
 )
 from .region import StationaryRegion
-from .spectral import half_weights, kl_basis, kl_forward, kl_inverse, periodic_component
+from .spectral import half_weights, kl_basis, kl_forward, kl_inverse
 
 __all__ = [
     "GMRFEstimator",
@@ -139,11 +139,12 @@ class GMRFParams(FactorParams):
         Factor the coefficients were multiplied by to make the model valid.
     spectral : str
         ``"pca2d"``.
-    radial : Tensor ``(B, C, K)`` or None
-        Band-limit factor: a radial power gain [dB] per decorrelated plane at the fixed
-        frequencies :data:`torchbtf.models.sar.RADIAL_NODES` (cycles/pixel), multiplying the
-        density (:func:`torchbtf.models.sar.radial_gain`): the MTF of a band-limited image, which
-        a 3-neighbour GMRF cannot follow. None: no factor (files written before it).
+    radial : Tensor ``(B, K, C, C)`` or None
+        Colour band-limit factor: the KL planes are ``M(|f|) Z`` with a real ``C × C`` matrix ``M``
+        at each of the fixed frequencies :data:`torchbtf.models.sar.RADIAL_NODES` (cycles/pixel),
+        interpolated in ``|f|`` (as :class:`torchbtf.models.car.CARParams` ``radial``): the MTF of
+        a band-limited image, which a 3-neighbour GMRF cannot follow, and the planes' coherence
+        per ring, which independent planes lack. None: no factor (files written before it).
 
     Examples
     --------
@@ -181,8 +182,8 @@ class GMRFParams(FactorParams):
         if self.radial is not None:
             from .sar import RADIAL_NODES
 
-            if tuple(self.radial.shape) != (B, C, len(RADIAL_NODES)):
-                raise ValueError(f"radial must be ({B}, {C}, {len(RADIAL_NODES)}), got {tuple(self.radial.shape)}")
+            if tuple(self.radial.shape) != (B, len(RADIAL_NODES), C, C):
+                raise ValueError(f"radial must be ({B}, {len(RADIAL_NODES)}, {C}, {C}), got {tuple(self.radial.shape)}")
 
     @property
     def channels(self) -> int:
@@ -216,19 +217,18 @@ class GMRFParams(FactorParams):
         return {"min_denominator": mn, "min_abs_det": mn, "cond": cond}
 
     def spectral_density(self, size) -> torch.Tensor:
-        """``S(ω) = σ² g(|f|) / denominator`` of the decorrelated planes (``g``: the band-limit
-        factor, 1 without one), ``(B, C, H, W//2+1)`` float64."""
-        return self.sigma2.to(torch.float64)[..., None, None] * _radial_power(self.radial, size, self.coef.device) \
-            / self.denominator(size)
+        """Power spectral density of each KL plane, ``(B, C, H, W//2+1)`` float64: ``σ² / denominator``,
+        and with the band-limit factor ``M`` the diagonal of ``M diag(σ² / denominator) Mᵀ``."""
+        S = self.sigma2.to(torch.float64)[..., None, None] / self.denominator(size)
+        M = _band_matrix(self.radial, size)
+        return S if M is None else torch.einsum("bhwij,bjhw->bihw", M ** 2, S)
 
 
-def _radial_power(radial: torch.Tensor | None, size, device) -> torch.Tensor | float:
-    """The band-limit power gain ``(B, C, H, W//2+1)`` on the rfft half grid of ``size`` (1.0 without one)."""
-    if radial is None:
-        return 1.0
-    from .sar import _radial_freq, radial_gain
+def _band_matrix(radial: torch.Tensor | None, size) -> torch.Tensor | None:
+    """The colour band-limit factor ``M (B, H, W//2+1, C, C)`` on the rfft half grid of ``size`` (or None)."""
+    from .car import _radial_filter
 
-    return radial_gain(radial.to(torch.float64), _radial_freq(tuple(size), device))
+    return _radial_filter(radial, tuple(size), half=True)
 
 
 # ---------------------------------------------------------------------------- estimation
@@ -326,20 +326,21 @@ def _kl_variances(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor) -> t
 
 
 def calibrate_sigma2(coef: torch.Tensor, support: Support, size, target: torch.Tensor,
-                     sigma2: torch.Tensor | None = None, radial: torch.Tensor | None = None) -> torch.Tensor:
-    """``σ²`` per plane whose implied variance ``σ² (1/N) Σ_{t ≠ 0} g_t / denominator_t`` (on the
-    ``size`` lattice, DC excluded; ``g`` the band-limit factor ``radial``, 1 without) equals
-    ``target`` exactly; planes with ``target == 0`` keep ``sigma2`` when given. Shape: ``(B, C)`` float64.
+                     sigma2: torch.Tensor | None = None) -> torch.Tensor:
+    """``σ²`` per plane whose implied variance ``σ² (1/N) Σ_{t ≠ 0} 1 / denominator_t`` (on the
+    ``size`` lattice, DC excluded) equals ``target`` exactly; planes with ``target == 0`` keep
+    ``sigma2`` when given. Shape: ``(B, C)`` float64.
 
     The pseudo-likelihood ``σ̂²`` is the conditional variance, which fixes the field variance
     only for a well-specified model; a shrunk (stabilized) fit has the shape of the shrunk
     model and the conditional variance of the unshrunk one (measured on real textures:
-    0.06–0.7× the sample variance, docs/real_textures.md).
+    0.06–0.7× the sample variance, docs/real_textures.md). With the band-limit factor the
+    estimator scales the factor instead (``_colour_scale``).
     """
     H, W = check_size(size)
     den = gmrf_denominator(coef, support, (H, W))  # (B, C, H, W//2+1)
     w = half_weights(W, coef.device)
-    g = w * _radial_power(radial, (H, W), coef.device) / den
+    g = w / den
     g[..., 0, 0] = 0
     gain = g.sum((-2, -1)) / (H * W)
     out = target.to(torch.float64) / gain
@@ -370,17 +371,18 @@ class GMRFEstimator(nn.Module):
         at most 12 offsets within radius 8, model at most this many bytes). Default None: the
         fixed default above (measured: no better on docs/real_textures.md).
     calibrate : bool
-        Set ``σ²`` so that the implied variance of every KL plane (on the fit lattice up to
-        128², DC excluded) equals its sample variance exactly (:func:`calibrate_sigma2`).
+        Set ``σ²`` so that the implied variance of every KL plane (on the fit lattice up to 128²,
+        DC excluded) equals its sample variance exactly (:func:`calibrate_sigma2`); with the
+        band-limit factor (which correlates the KL planes) one amplitude per colour plane folded
+        into the factor makes every colour plane's exact instead.
     band_limit : bool
-        Fit the radial band-limit factor ``params.radial`` (images of at least 16²; default):
-        per KL plane, the gain at the 16 rings of :func:`torchbtf.metrics.power_spectrum_distance`
-        and the corners that makes the model's ring powers those of the plane's periodic
-        component (:func:`torchbtf.models.sar.fit_radial_gain`, as the SAR's; the same share
-        :data:`torchbtf.models.sar.BAND_SMOOTH_SHARE` of the crop's smooth part in the lowest
-        ring), before the variance calibration. A 3-neighbour GMRF's density is nearly flat; a
-        blurred or upsampled image loses 30-90 dB towards Nyquist (measured without it: 7-21 dB
-        median spectrum distance, docs/real_textures.md).
+        Fit the colour band-limit factor ``params.radial`` (images of at least 16²; default): a
+        matrix per ring of :func:`torchbtf.metrics.power_spectrum_distance` (and the corners)
+        that makes the model's ring cross-spectra of the KL planes those of their periodic
+        components (:func:`torchbtf.models.car.fit_colour_band`, as the CAR's), before the
+        variance calibration. A 3-neighbour GMRF's density is nearly flat; a blurred or
+        upsampled image loses 30-90 dB towards Nyquist (measured without it: 7-21 dB median
+        spectrum distance, docs/real_textures.md).
 
     Shape:
         ``forward(x)``: ``x (B, C, H, W)`` → :class:`GMRFParams` batched over B, in x's dtype.
@@ -453,9 +455,12 @@ class GMRFEstimator(nn.Module):
         if getattr(self, "band_limit", False) and min(x.shape[-2:]) >= 16:
             radial = _fit_band(x, mean, basis, coef, sigma2, support)
         if self.calibrate:
-            target = _kl_variances(x, mean, basis)
             grid = (min(x.shape[-2], CHECK_GRID[0]), min(x.shape[-1], CHECK_GRID[1]))
-            sigma2 = calibrate_sigma2(coef, support, grid, target, sigma2, radial)
+            if radial is None:
+                sigma2 = calibrate_sigma2(coef, support, grid, _kl_variances(x, mean, basis), sigma2)
+            else:  # the factor correlates the KL planes: the colour planes' variances, folded into it
+                radial = _colour_scale(radial, coef, sigma2, support, basis, grid,
+                                       x.to(torch.float64).var((-2, -1), correction=0))
         dt = x.dtype
         return GMRFParams(coef=coef.to(dt), sigma2=sigma2.to(dt), mean=mean.to(dt), support=support,
                           basis=basis.to(dt), shrink=shrink.to(dt), spectral=self.spectral,
@@ -467,18 +472,30 @@ class GMRFEstimator(nn.Module):
 
 def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor, coef: torch.Tensor,
               sigma2: torch.Tensor, support: Support) -> torch.Tensor:
-    """The band-limit gains ``(B, C, K)`` [dB] of each KL plane (see ``GMRFEstimator(band_limit)``)."""
-    from .sar import BAND_GRID, BAND_SMOOTH_SHARE, _ring_target, fit_radial_gain
+    """The colour band-limit factor ``(B, K, C, C)`` of the KL planes (``GMRFEstimator(band_limit)``)."""
+    from .car import fit_colour_band
+    from .sar import BAND_GRID
 
-    B, C, H, W = x.shape
+    H, W = x.shape[-2:]
     raw = kl_forward(x.to(torch.float64), mean.to(torch.float64), basis.to(torch.float64))
-    z = periodic_component(raw)
-    z = z - z.mean((-2, -1), keepdim=True)
-    extra = raw.var((-2, -1), correction=0) - z.pow(2).mean((-2, -1))  # the crop's smooth part
-    tg = _ring_target(z.reshape(B * C, 1, H, W), BAND_SMOOTH_SHARE * extra.reshape(-1))
     bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
-    model = sigma2.to(torch.float64)[..., None, None] / gmrf_denominator(coef, support, bgrid)
-    return fit_radial_gain(model.reshape(B * C, bgrid[0], -1), bgrid, target=tg).reshape(B, C, -1)
+    den = gmrf_denominator(coef, support, bgrid)
+    F = torch.diag_embed((sigma2.to(torch.float64)[..., None, None] / den).sqrt().permute(0, 2, 3, 1))
+    return fit_colour_band(raw, F.to(torch.complex128))
+
+
+def _colour_scale(radial: torch.Tensor, coef: torch.Tensor, sigma2: torch.Tensor, support: Support, basis: torch.Tensor,
+                  size, target: torch.Tensor) -> torch.Tensor:
+    """``radial`` with one amplitude per *colour* plane folded in (``M → Uᵀ D U M``) so that every
+    colour plane's implied variance (on the ``size`` lattice, DC excluded) is ``target`` exactly."""
+    H, W = size
+    S = sigma2.to(torch.float64)[..., None, None] / gmrf_denominator(coef, support, (H, W)) * half_weights(W, coef.device)
+    S[..., 0, 0] = 0
+    U = basis.to(torch.float64)
+    UM = torch.einsum("bci,bhwij->bhwcj", U, _band_matrix(radial, (H, W)))
+    implied = torch.einsum("bhwcj,bjhw->bc", UM ** 2, S) / (H * W)
+    d = torch.where(target > 0, (target / implied.clamp_min(1e-300)).sqrt(), torch.ones_like(implied))
+    return torch.einsum("bci,bc,bcj,bkjl->bkil", U, d, U, radial.to(torch.float64))
 
 
 # ---------------------------------------------------------------------------- synthesis
@@ -507,13 +524,16 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
         raise UnstableModelError(
             f"GMRF params of batch entry {b} are invalid at size {H}x{W}: min_ω (1 − 2 Σ a_s cos ω·s) = "
             f"{float(mn[b]):.3g} < tolerance {tol:g}")
-    filt = (params.sigma2.to(torch.float64)[..., None, None] * _radial_power(params.radial, (H, W), dev)
-            / den).sqrt().to(dt)
+    filt = (params.sigma2.to(torch.float64)[..., None, None] / den).sqrt().to(dt)
     if noise is None:
         noise = torch.randn(B, C, H, W, generator=generator, dtype=dt, device=dev)
     elif tuple(noise.shape) != (B, C, H, W):
         raise ValueError(f"noise must be ({B}, {C}, {H}, {W}), got {tuple(noise.shape)}")
-    z = torch.fft.irfft2(torch.fft.rfft2(noise.to(dt)) * filt, s=(H, W))
+    Z = torch.fft.rfft2(noise.to(dt)) * filt
+    M = _band_matrix(params.radial, (H, W))
+    if M is not None:  # the colour band-limit factor mixes the KL planes per frequency
+        Z = torch.einsum("bhwij,bjhw->bihw", M.to(Z.real.dtype).to(Z.dtype), Z)
+    z = torch.fft.irfft2(Z, s=(H, W))
     if params.basis is not None:
         return kl_inverse(z, params.mean, params.basis)
     return z + params.mean.to(dt)[..., None, None]
