@@ -332,14 +332,18 @@ def _before() -> list[str]:
             BEFORE.read_text().strip(), ""]
 
 
-NOTES = Path(__file__).resolve().parent.parent / "docs" / "real_textures_band_limit.md"
+DOCS = Path(__file__).resolve().parent.parent / "docs"
+NOTES = (("Second round: CAR, GMRF, ms3, the references", DOCS / "real_textures_round2.md"),
+         ("Band-limit factor (SAR)", DOCS / "real_textures_band_limit.md"))
 
 
 def _notes() -> list[str]:
-    """The band-limit factor's before/after and held-out check (kept beside the generated tables)."""
-    if not NOTES.exists():
-        return []
-    return ["## Band-limit factor", "", NOTES.read_text().strip(), ""]
+    """The changes' before/after, held-out checks and findings (kept beside the generated tables)."""
+    out = []
+    for title, path in NOTES:
+        if path.exists():
+            out += [f"## {title}", "", path.read_text().strip(), ""]
+    return out
 
 
 def main(argv=None) -> None:

@@ -81,11 +81,13 @@ def test_fft_synthesis_has_the_dense_covariance():
     acf = torch.fft.irfft2(p.spectral_density((12, 12))[0, 0], s=(12, 12))
     torch.testing.assert_close(acf.reshape(-1), C[0], rtol=0, atol=1e-10)
     # And the synthesizer's filter realises it: the impulse-like check via the noise argument.
+    # Its DC term is dropped (the mean is params.mean): the covariance less the DC mode's S_0 / N.
     noise = torch.zeros(1, 1, 12, 12, dtype=F64)
     noise[0, 0, 0, 0] = 1.0
     h = gmrf_synthesize(p, (12, 12), noise=noise)[0, 0]  # the filter's impulse response
     circ = torch.stack([torch.roll(h, shifts=(i, j), dims=(0, 1)).reshape(-1) for i in range(12) for j in range(12)])
-    torch.testing.assert_close(circ @ circ.T, C, rtol=0, atol=1e-10)
+    s0 = float(p.spectral_density((12, 12))[0, 0, 0, 0])
+    torch.testing.assert_close(circ @ circ.T, C - s0 / 144, rtol=0, atol=1e-10)
 
 
 def test_estimator_round_trip_pca2d():

@@ -1000,7 +1000,8 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
 
     ``method="recursion"``: the causal recursion runs on ``(H + margin) × (W + 2·margin)`` from
     zeros and the start-up margin (top, left, right) is discarded, so the output is (close to)
-    stationary. ``"spectral"``: the exact stationary spectrum on the ``H × W`` torus by FFT
+    stationary; the output's sample mean is set to ``params.mean`` (as the torus draws': the
+    calibrated variance is the window's around its own mean). ``"spectral"``: the exact stationary spectrum on the ``H × W`` torus by FFT
     (a periodic tile; ``B_t^{-1} Σ^{1/2}`` times white noise). ``"auto"`` (default): the
     recursion where its start-up transient dies out within the margin, the spectrum otherwise
     (:func:`car_synthesis_method`; :class:`CAREstimator` calibrates each fit's variance for the
@@ -1047,7 +1048,10 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
         if Mr is not None:
             Z = torch.einsum("bhwij,bjhw->bihw", Mr.to(torch.complex128), torch.fft.rfft2(z.to(torch.float64)))
             z = torch.fft.irfft2(Z, s=(He, We)).to(dt)
+        # The window's own mean is the model's (the variance is calibrated around it, Fejér); its
+        # random offset, which the band factor's lowest ring amplifies, is not texture.
         z = z[:, :, margin:margin + H, margin:margin + W]
+        z = z - z.mean((-2, -1), keepdim=True)
         if bool(spectral.any()):  # a mixed batch: the near-unit-root entries from their spectrum
             z = torch.where(spectral[:, None, None, None], _car_spectral(params, (H, W), generator), z)
     if params.basis is not None:

@@ -503,7 +503,8 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
                     tol: float = DEFAULT_TOL / 10, noise: torch.Tensor | None = None) -> torch.Tensor:
     """Draw one GMRF field per batch entry on the ``H × W`` torus by FFT (functional core).
 
-    ``Y = IFFT(sqrt(S) · FFT(ε)) `` per decorrelated plane, then the KL back-transform.
+    ``Y = IFFT(sqrt(S) · FFT(ε)) `` per decorrelated plane (the DC term dropped: the field's mean
+    is ``params.mean``), then the KL back-transform.
 
     Shape:
         returns ``(B, C, H, W)`` in ``params.dtype``; ``noise`` (optional) is the white unit
@@ -530,6 +531,7 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
     elif tuple(noise.shape) != (B, C, H, W):
         raise ValueError(f"noise must be ({B}, {C}, {H}, {W}), got {tuple(noise.shape)}")
     Z = torch.fft.rfft2(noise.to(dt)) * filt
+    Z[..., 0, 0] = 0  # DC: the mean's (what the calibration excludes); a near-unit-root fit's DC gain is huge
     M = _band_matrix(params.radial, (H, W))
     if M is not None:  # the colour band-limit factor mixes the KL planes per frequency
         Z = torch.einsum("bhwij,bjhw->bihw", M.to(Z.real.dtype).to(Z.dtype), Z)
