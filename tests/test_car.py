@@ -293,3 +293,86 @@ def test_stabilized_fit_is_accepted_by_the_synthesizer_after_float32_rounding():
     assert float(p.levels[-1].stability()["spectral_radius"]) < 0.999 + 1e-6
     y = m.sample(p, (64, 64), generator=torch.Generator().manual_seed(0))
     assert y.shape == (1, 3, 64, 64) and torch.isfinite(y).all()
+
+
+# ---------------------------------------------------------------------------- near-unit-root fits
+def test_band_limited_crops_synthesize_with_calibrated_variance():
+    """Upsampled and blurred photographs give near-unit-root CAR fits (recursion spectral radius
+    near 1): the recursion from a 32-px margin gave 0.63-0.75x the std (its start-up transient
+    decays as ρ^32). Method "auto" draws them from the stationary spectrum on the torus, for
+    which the estimator calibrated the variance: the std of 16 draws is within 5 % (measured
+    spread 1-2 %)."""
+    from torchbtf.models.car import car_synthesis_method
+    from torchbtf.textures import real_texture
+
+    for name, deg in [("gravel", "upsample2"), ("hubble_deep_field", "blur")]:
+        x = real_texture(name, deg, 64)
+        p = CAREstimator(stabilize=True)(x)
+        assert bool(car_synthesis_method(p.coef, p.support).all())
+        ys = torch.cat([car_synthesize(p, (64, 64), generator=_gen(s)) for s in range(16)])
+        ratio = ys.std((-2, -1)).mean(0) / x.std((-2, -1))[0]
+        torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=0.05, rtol=0)
+
+
+def test_spectral_method_has_the_model_covariance():
+    """method="spectral" is the torus CAR: its variance and lag-1 covariances are the model's
+    (density sampled on the output grid); "auto" keeps the recursion for a fit whose transient
+    dies out in the margin."""
+    from torchbtf.models.car import car_synthesis_method
+
+    p = _known_params(B=2)
+    assert not bool(car_synthesis_method(p.coef, p.support).any())
+    y = car_synthesize(p, (192, 192), generator=_gen(21), method="spectral")
+    z = y - p.mean[..., None, None]
+    S = p.spectral_density((192, 192))
+    S[:, 0, 0] = 0  # DC is the mean's
+    acf = torch.fft.ifft2(S.permute(0, 3, 4, 1, 2)).real
+    for u in [(0, 0), (1, 0), (0, 1)]:
+        emp = (z * torch.roll(z, shifts=(-u[0], -u[1]), dims=(-2, -1))).mean((-2, -1))
+        want = acf[:, torch.arange(3), torch.arange(3), u[0], u[1]]
+        torch.testing.assert_close(emp, want, rtol=0.1, atol=0.0)
+    assert torch.allclose(z.mean((-2, -1)), torch.zeros(2, 3, dtype=F64), atol=1e-12)
+    with pytest.raises(ValueError, match="method"):
+        car_synthesize(p, (8, 8), method="fft")
+    with pytest.raises(ValueError, match="method"):
+        CARSynthesizer(method="fft")
+
+
+def test_band_limit_factor():
+    """The colour band-limit factor (params.radial: a C×C matrix per ring) takes a blurred crop's
+    spectrum distance from 10-18 dB (docs/real_textures.md, before) under 3 dB; its variance
+    stays calibrated, both by the spectral draw and by the (filtered) recursion, and it
+    round-trips through the state dict. On a colour crop whose planes' coherence the CAR's
+    coupling misses (immunohistochemistry 64²: L/a/b 0.96 / 3.21 / 3.57 dB with per-component
+    gains, measured) the ring matrices match the cross-spectra (1.00 / 0.86 / 1.03): every Lab
+    channel within 1.5 dB."""
+    from torchbtf.metrics import power_spectrum_distance
+    from torchbtf.textures import real_texture
+
+    x = real_texture("hubble_deep_field", "blur", 64)
+    p = CAREstimator(stabilize=True)(x)
+    q = CAREstimator(stabilize=True, band_limit=False)(x)
+    assert p.radial.shape == (1, 17, 3, 3) and q.radial is None
+    ys = torch.cat([car_synthesize(p, (64, 64), generator=_gen(s)) for s in range(4)])
+    zs = torch.cat([car_synthesize(q, (64, 64), generator=_gen(s)) for s in range(4)])
+    with_f = float(power_spectrum_distance(ys.clamp(0, 1), x.expand_as(ys)).mean())
+    without = float(power_spectrum_distance(zs.clamp(0, 1), x.expand_as(zs)).mean())
+    assert with_f < 3.0 and without > 3 * with_f, (with_f, without)
+    tensors, meta = p.to_state()
+    back = CARParams.from_state(tensors, meta)
+    assert torch.equal(back.radial, p.radial)
+    # The recursion with the factor (applied by FFT on the rectangle with margins on all sides):
+    # a well-behaved native fit, its variance against the factored density on a large grid.
+    n = real_texture("gravel", "native", 64)
+    r = CAREstimator(stabilize=True)(n)
+    assert r.radial is not None
+    big = torch.cat([car_synthesize(r, (128, 128), generator=_gen(40 + s), method="recursion") for s in range(4)])
+    S = r.spectral_density((256, 256)).real.mean((1, 2)).diagonal(dim1=-2, dim2=-1)
+    torch.testing.assert_close(big.var((-2, -1)).mean(0, keepdim=True), S, rtol=0.1, atol=0)
+    with pytest.raises(ValueError, match="radial"):
+        CARParams(coef=p.coef, noise_cov=p.noise_cov, mean=p.mean, support=p.support, radial=p.radial[:, :5])
+    c = real_texture("immunohistochemistry", "native", 64)
+    pc = CAREstimator(stabilize=True)(c)
+    ys = torch.cat([car_synthesize(pc, (64, 64), generator=_gen(50 + s)) for s in range(4)])
+    per = power_spectrum_distance(ys.clamp(0, 1), c.expand_as(ys), per_channel=True).mean(0)
+    assert float(per.max()) < 1.5, per

@@ -81,11 +81,13 @@ def test_fft_synthesis_has_the_dense_covariance():
     acf = torch.fft.irfft2(p.spectral_density((12, 12))[0, 0], s=(12, 12))
     torch.testing.assert_close(acf.reshape(-1), C[0], rtol=0, atol=1e-10)
     # And the synthesizer's filter realises it: the impulse-like check via the noise argument.
+    # Its DC term is dropped (the mean is params.mean): the covariance less the DC mode's S_0 / N.
     noise = torch.zeros(1, 1, 12, 12, dtype=F64)
     noise[0, 0, 0, 0] = 1.0
     h = gmrf_synthesize(p, (12, 12), noise=noise)[0, 0]  # the filter's impulse response
     circ = torch.stack([torch.roll(h, shifts=(i, j), dims=(0, 1)).reshape(-1) for i in range(12) for j in range(12)])
-    torch.testing.assert_close(circ @ circ.T, C, rtol=0, atol=1e-10)
+    s0 = float(p.spectral_density((12, 12))[0, 0, 0, 0])
+    torch.testing.assert_close(circ @ circ.T, C - s0 / 144, rtol=0, atol=1e-10)
 
 
 def test_estimator_round_trip_pca2d():
@@ -190,3 +192,38 @@ def test_collinear_planes_give_a_clear_error():
     x = x[:, :1].expand(-1, 3, -1, -1).contiguous().float()
     with pytest.raises(ValueError, match="plane"):
         GMRFEstimator()(x)
+
+
+def test_band_limit_factor_on_a_blurred_photograph():
+    """A blurred photograph loses 30-90 dB towards Nyquist, which a 3-neighbour GMRF cannot
+    follow (median spectrum distance 21 dB on docs/real_textures.md's blurred crops); the colour
+    band-limit factor (a matrix per ring on the KL planes) brings this crop's distance under
+    3 dB and keeps the calibrated variance exact (implied = sample variance of every colour
+    plane) and the std of 16 draws within 5 %; old params (no factor) still synthesize and
+    round-trip."""
+    from torchbtf.metrics import power_spectrum_distance
+    from torchbtf.models.gmrf import _band_matrix
+    from torchbtf.models.spectral import half_weights
+    from torchbtf.textures import real_texture
+
+    x = real_texture("hubble_deep_field", "blur", 64)
+    p = GMRFEstimator(stabilize=True)(x)
+    q = GMRFEstimator(stabilize=True, band_limit=False)(x)
+    assert p.radial.shape == (1, 17, 3, 3) and q.radial is None
+    S = p.sigma2[..., None, None] / p.denominator((64, 64)) * half_weights(64, x.device)  # (B, C, H, Wr)
+    S[..., 0, 0] = 0
+    UM = torch.einsum("bci,bhwij->bhwcj", p.basis, _band_matrix(p.radial, (64, 64)))
+    implied = torch.einsum("bhwcj,bjhw->bc", UM ** 2, S) / 64 ** 2
+    torch.testing.assert_close(implied, x.var((-2, -1), correction=0), rtol=1e-9, atol=0)
+    ys = torch.cat([gmrf_synthesize(p, (64, 64), torch.Generator().manual_seed(s)) for s in range(16)])
+    ratio = ys.std((-2, -1)).mean(0) / x.std((-2, -1))[0]
+    torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=0.05, rtol=0)
+    with_f = float(power_spectrum_distance(ys.clamp(0, 1), x.expand_as(ys)).mean())
+    zs = torch.cat([gmrf_synthesize(q, (64, 64), torch.Generator().manual_seed(s)) for s in range(4)])
+    without = float(power_spectrum_distance(zs.clamp(0, 1), x.expand_as(zs)).mean())
+    assert with_f < 3.0 and without > 3 * with_f, (with_f, without)
+    tensors, meta = p.to_state()
+    assert torch.equal(GMRFParams.from_state(tensors, meta).radial, p.radial)
+    with pytest.raises(ValueError, match="radial"):
+        GMRFParams(coef=p.coef, sigma2=p.sigma2, mean=p.mean, support=p.support, basis=p.basis,
+                   radial=p.radial[:, :5])

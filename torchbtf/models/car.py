@@ -30,7 +30,7 @@ from .base import (
     check_texture,
 )
 from .region import StationaryRegion
-from .spectral import kl_basis, kl_inverse
+from .spectral import kl_basis, kl_inverse, periodic_component
 
 __all__ = [
     "CAREstimator",
@@ -39,8 +39,10 @@ __all__ = [
     "calibrate_noise_cov",
     "car_fit",
     "car_recursion",
+    "car_synthesis_method",
     "car_synthesize",
     "car_transfer",
+    "fit_colour_band",
     "wavefront_slope",
 ]
 
@@ -49,6 +51,12 @@ DEFAULT_PRIOR = 1e-6
 DEFAULT_BETA0 = 2.0
 CHECK_GRID = (128, 128)
 DEFAULT_MARGIN = 32
+# The recursion from zeros is used when its start-up transient (amplitude ~ ρ^margin, ρ the
+# recursion's spectral radius) has died out to this within the discarded margin; otherwise (a
+# near-unit-root fit: band-limited input) the field is drawn from the exact stationary spectrum
+# on the output torus (car_synthesize, method "auto").
+BURN_IN_TOL = 1e-2
+SYNTHESIS_METHODS = ("auto", "recursion", "spectral")
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -90,18 +98,20 @@ def wavefront_slope(offsets) -> int:
     return w
 
 
-def car_transfer(coef: torch.Tensor, support: Support, size) -> torch.Tensor:
+def car_transfer(coef: torch.Tensor, support: Support, size, half: bool = False) -> torch.Tensor:
     """``B_t = I − Σ_s A_s exp(+i ω_st)`` on the full frequency grid of ``size``.
 
+    ``half``: only the ``W // 2 + 1`` columns of the rfft half grid.
+
     Shape:
-        coef ``(B, T)`` → complex128 ``(B, H, W, d, d)``.
+        coef ``(B, T)`` → complex128 ``(B, H, W, d, d)`` (``(B, H, W // 2 + 1, d, d)`` with ``half``).
     """
     H, W = check_size(size)
     offs, _ = _layout(support)
     d = support.planes
     g = _gamma(coef.to(torch.float64), support).reshape(-1, d, len(offs), d).to(torch.complex128)
     w1 = 2 * math.pi * torch.arange(H, dtype=torch.float64, device=coef.device) / H
-    w2 = 2 * math.pi * torch.arange(W, dtype=torch.float64, device=coef.device) / W
+    w2 = 2 * math.pi * torch.arange(W // 2 + 1 if half else W, dtype=torch.float64, device=coef.device) / W
     s = torch.tensor(offs, dtype=torch.float64, device=coef.device)
     ph = torch.exp(1j * (s[:, 0, None, None] * w1[:, None] + s[:, 1, None, None] * w2[None, :]))  # (η, H, W)
     A = torch.einsum("bikj,khw->bhwij", g, ph)
@@ -240,6 +250,32 @@ def _validity(coef: torch.Tensor, support: Support, size=CHECK_GRID) -> tuple[to
     return _det_grid(coef, support, size)(1.0), _spectral_radius(coef, support)
 
 
+def _radial_filter(radial: torch.Tensor | None, size, half: bool = False) -> torch.Tensor | None:
+    """The colour band-limit factor ``M(|f|)`` on the grid of ``size``: real ``(B, H, W, C, C)``
+    (``W // 2 + 1`` columns with ``half``), or None.
+
+    ``radial (B, K, C, C)`` holds ``M`` at :data:`torchbtf.models.sar.RADIAL_NODES`; in between it
+    is interpolated linearly in ``|f|`` (a convex combination: ``M S Mᵀ`` stays a density) and held
+    constant outside, as :func:`torchbtf.models.sar.radial_gain` does for the SAR's gains.
+    """
+    if radial is None:
+        return None
+    from .sar import RADIAL_RINGS
+
+    H, W = size
+    dev = radial.device
+    K = radial.shape[1]
+    f1 = torch.fft.fftfreq(H, dtype=torch.float64, device=dev)
+    f2 = (torch.fft.rfftfreq if half else torch.fft.fftfreq)(W, dtype=torch.float64, device=dev)
+    f = torch.sqrt(f1[:, None] ** 2 + f2[None, :] ** 2)
+    pos = (f * (2 * RADIAL_RINGS) - 0.5).clamp(0, K - 1)
+    lo = pos.floor().long().clamp(max=K - 1)
+    hi = (lo + 1).clamp(max=K - 1)
+    t = (pos - lo)[None, :, :, None, None]
+    R = radial.to(torch.float64)
+    return R[:, lo] * (1 - t) + R[:, hi] * t
+
+
 def _fejer(n: int, L: int, device) -> torch.Tensor:
     """``|Σ_{k<n} e^{iωk}|² / n²`` at the ``L`` frequencies ``ω = 2π t / L``."""
     w = 2 * math.pi * torch.arange(L, dtype=torch.float64, device=device) / L
@@ -249,7 +285,8 @@ def _fejer(n: int, L: int, device) -> torch.Tensor:
 
 
 def calibrate_noise_cov(coef: torch.Tensor, cov: torch.Tensor, support: Support, size,
-                        target: torch.Tensor, iters: int = 30, window=None) -> tuple[torch.Tensor, torch.Tensor]:
+                        target: torch.Tensor, iters: int = 30, window=None, radial: torch.Tensor | None = None
+                        ) -> tuple[torch.Tensor, torch.Tensor]:
     """Scale the noise covariance, ``Σ → D Σ D`` with ``D`` diagonal positive, so that the
     implied variance of every plane equals ``target``.
 
@@ -260,13 +297,17 @@ def calibrate_noise_cov(coef: torch.Tensor, cov: torch.Tensor, support: Support,
     long margin gives. It is quadratic in ``D``; ``D`` is found
     by the fixed-point ``D_i ← D_i sqrt(target_i / implied_i)`` (exact for a diagonal ``Σ``
     in one step; the colour correlations of ``Σ`` are kept). Returns ``(Σ, relative error of
-    the implied variance (B, C))``, float64.
+    the implied variance (B, C))``, float64. ``radial``: the band-limit factor
+    (:class:`CARParams`), ``B_t^{-1} → M_t B_t^{-1}``.
 
     Shape:
         coef ``(B, T)``, cov ``(B, C, C)``, target ``(B, C)``.
     """
     H, W = check_size(size)
     _, inv = _det_inv(car_transfer(coef, support, (H, W)))  # (B, H, W, C, C)
+    Mr = _radial_filter(radial, (H, W))
+    if Mr is not None:
+        inv = Mr.to(inv.dtype) @ inv
     if window is None:
         wt = torch.ones(H, W, dtype=torch.float64, device=coef.device)
         wt[0, 0] = 0  # DC excluded
@@ -360,6 +401,13 @@ class CARParams(FactorParams):
         ``"3d"`` or ``"pca2d"``.
     beta : float or None
         Posterior degrees of freedom ``β = β0 + n − 1`` of the Bayesian estimate.
+    radial : Tensor ``(B, K, C, C)`` or None
+        Colour band-limit factor: the field is ``M(|f|) Y`` with a real ``C × C`` matrix ``M`` at
+        each of the :data:`torchbtf.models.sar.RADIAL_NODES` (cycles/pixel; the 16 rings of
+        :func:`torchbtf.metrics.power_spectrum_distance` and the corners), interpolated in
+        ``|f|`` (:func:`_radial_filter`; on the KL planes for ``pca2d``): the MTF of a
+        band-limited image and the colour coherence per ring, which the CAR's own colour
+        coupling does not follow. None: no factor.
 
     Examples
     --------
@@ -377,6 +425,7 @@ class CARParams(FactorParams):
     shrink: torch.Tensor | None = None
     spectral: str = "3d"
     beta: float | None = None
+    radial: torch.Tensor | None = None
 
     def __post_init__(self):
         _check_causal(self.support)
@@ -397,6 +446,11 @@ class CARParams(FactorParams):
             raise ValueError(f"basis must be ({B}, {C}, {C}), got {tuple(self.basis.shape)}")
         if self.spectral not in ("3d", "pca2d"):
             raise ValueError(f"spectral must be '3d' or 'pca2d', got {self.spectral!r}")
+        if self.radial is not None:
+            from .sar import RADIAL_NODES
+
+            if tuple(self.radial.shape) != (B, len(RADIAL_NODES), C, C):
+                raise ValueError(f"radial must be ({B}, {len(RADIAL_NODES)}, {C}, {C}), got {tuple(self.radial.shape)}")
 
     @property
     def channels(self) -> int:
@@ -435,6 +489,9 @@ class CARParams(FactorParams):
     def spectral_density(self, size) -> torch.Tensor:
         """``S_t = B_t^{-1} Σ B_t^{-H}`` (rotated back by the KL basis for ``pca2d``), ``(B, H, W, C, C)``."""
         _, inv = _det_inv(self.transfer(size))
+        Mr = _radial_filter(self.radial, check_size(size))
+        if Mr is not None:
+            inv = Mr.to(inv.dtype) @ inv
         S = inv @ self.noise_cov.to(torch.complex128)[:, None, None] @ inv.conj().transpose(-1, -2)
         if self.basis is not None:
             U = self.basis.to(torch.complex128)[:, None, None]
@@ -582,6 +639,10 @@ class CAREstimator(nn.Module):
         (on the fit lattice up to 128², DC excluded) equals its sample variance: the Bayesian
         ``Σ̂`` is the one-step prediction error, which gives the right field variance only for
         a well-specified model (measured on real textures: 0.25–1.2×, docs/real_textures.md).
+        The implied variance is that of the synthesis ``CARSynthesizer(method="auto")`` will
+        use for the fit (:func:`car_synthesis_method`): the stationary field seen through an
+        ``H × W`` window (Fejér-weighted density on a grid up to 4× finer) for the recursion,
+        the density sampled on the ``H × W`` torus for the spectral draw.
 
     Shape:
         ``forward(x)``: ``x (B, C, H, W)`` → :class:`CARParams` batched over B, in x's dtype.
@@ -596,7 +657,7 @@ class CAREstimator(nn.Module):
     def __init__(self, support: Support | None = None, prior: float | torch.Tensor = DEFAULT_PRIOR,
                  beta0: float = DEFAULT_BETA0, spectral: str = "3d", stabilize: bool = False,
                  tol: float = DEFAULT_TOL, calibrate: bool = True,
-                 support_bytes: int | None = 1400):
+                 support_bytes: int | None = 1400, band_limit: bool = True):
         super().__init__()
         if spectral not in ("3d", "pca2d"):
             raise ValueError(f"spectral must be '3d' or 'pca2d', got {spectral!r}")
@@ -612,6 +673,7 @@ class CAREstimator(nn.Module):
         self.spectral, self.stabilize, self.tol = spectral, stabilize, float(tol)
         self.calibrate = bool(calibrate)
         self.support_bytes = support_bytes
+        self.band_limit = bool(band_limit)
 
     def _support_for(self, C: int, x: torch.Tensor | None = None) -> Support:
         if self.support is None and x is not None and self.support_bytes and min(x.shape[-2:]) >= 16:
@@ -663,19 +725,130 @@ class CAREstimator(nn.Module):
             cov = _lambda(fit["V"], coef, support) / fit["beta"]
             if self.spectral == "pca2d":
                 cov = torch.diag_embed(torch.diagonal(cov, dim1=1, dim2=2))
-        if self.calibrate:
-            C = x.shape[1]
-            target = torch.diagonal(G, dim1=1, dim2=2)[:, :C] / n  # sample variances of the (KL) planes
-            h, w = x.shape[-2:]
-            grid = (max(h, min(4 * h, 256)), max(w, min(4 * w, 256)))
-            cov, _ = calibrate_noise_cov(coef, cov, support, grid, target, window=(h, w))
+        C, h, w = x.shape[1:]
+        target = torch.diagonal(G, dim1=1, dim2=2)[:, :C] / n  # sample variances of the (KL) planes
+        grid = (max(h, min(4 * h, 256)), max(w, min(4 * w, 256)))
+        # Exact for the synthesis that method "auto" will use: the recursion's stationary field
+        # seen through an h×w window, or the spectral draw on the h×w torus (DC excluded).
+        spec = car_synthesis_method(coef.to(x.dtype).to(torch.float64), support)  # as stored
+        rec = ~spec
+
+        def calib(cov, radial):
+            cov = cov.clone()
+            for sel, size, win in ((rec, grid, (h, w)), (spec, (h, w), None)):
+                if bool(sel.any()):
+                    cov[sel] = calibrate_noise_cov(coef[sel], cov[sel], support, size, target[sel], window=win,
+                                                   radial=None if radial is None else radial[sel])[0]
+            return cov
+
+        radial = None
+        if getattr(self, "band_limit", False) and min(h, w) >= 16:
+            radial = _fit_band(x, mean, basis, coef, cov, support)
+        if self.calibrate and radial is None:
+            cov = calib(cov, None)
+        elif self.calibrate:
+            # With the factor, one amplitude per plane folded into its rows (D M): exact, always
+            # feasible, and it keeps the fitted ring cross-spectra's coherence (a D Σ D on the noise
+            # would move it through the CAR's coupling).
+            err = torch.zeros_like(target)
+            for sel, size, win in ((rec, grid, (h, w)), (spec, (h, w), None)):
+                if bool(sel.any()):
+                    err[sel] = calibrate_noise_cov(coef[sel], cov[sel], support, size, target[sel], iters=0,
+                                                   window=win, radial=radial[sel])[1]
+            d = torch.where(target > 0, (1 + err).clamp_min(1e-300).rsqrt(), torch.ones_like(err))
+            radial = d[:, None, :, None] * radial
         dt = x.dtype
         return CARParams(coef=coef.to(dt), noise_cov=cov.to(dt), mean=mean.to(dt), support=support,
                          basis=None if basis is None else basis.to(dt), shrink=shrink.to(dt),
-                         spectral=self.spectral, beta=fit["beta"])
+                         spectral=self.spectral, beta=fit["beta"], radial=None if radial is None else radial.to(dt))
 
     def extra_repr(self) -> str:
         return f"spectral={self.spectral!r}, stabilize={self.stabilize}, tol={self.tol:g}, support={self.support!r}"
+
+
+def _sym_sqrt(A: torch.Tensor, inverse: bool = False) -> torch.Tensor:
+    """``A^{±1/2}`` of symmetric PSD ``(..., C, C)`` (eigenvalues floored at 1e-12 of the largest).
+
+    Normalised by the trace first (eigh of a badly scaled matrix may not converge)."""
+    tr = torch.diagonal(A, dim1=-2, dim2=-1).sum(-1).abs().clamp_min(1e-300)[..., None, None]
+    e, V = torch.linalg.eigh(torch.nan_to_num(0.5 * (A + A.transpose(-1, -2)) / tr))
+    e = e.clamp_min(1e-12 * e.amax(-1, keepdim=True).clamp_min(1e-300))
+    return (V * (e.rsqrt() if inverse else e.sqrt())[..., None, :]) @ V.transpose(-1, -2) * tr.rsqrt().pow(1 if inverse else -1)
+
+
+def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8) -> torch.Tensor:
+    """The colour band-limit factor ``radial (B, K, C, C)`` of a model with synthesis filter ``Fm``.
+
+    ``raw (B, C, H, W)``: the zero-mean training planes; ``Fm``: the model's synthesis filter
+    ``F`` (``F Fᴴ`` its density) on the rfft half grid of the band grid
+    ``(min(H, 96), min(W, 96))``, complex ``(B, h, wr, C, C)``.
+
+    Per ring of :func:`torchbtf.models.sar._ring_index` (the metric's 16 rings and the corners) the
+    target ``T_k`` is the ring mean of the real cross-periodogram ``Re(Ẑ_i Ẑ_j*) / N`` of the
+    planes' periodic components plus, in the lowest ring, the share
+    :data:`torchbtf.models.sar.BAND_SMOOTH_SHARE` of the crop's smooth-part covariance (as the
+    SAR's gains). Fixed point on the node matrices: ``M_k ← X_k M_k`` with ``X_k`` the
+    symmetric solution of ``X S_k X = T_k`` (``S_k``: the ring mean of ``M F Fᴴ Mᵀ``,
+    ``X = S^{-1/2}(S^{1/2} T S^{1/2})^{1/2} S^{-1/2}``), exact for a density constant over a ring.
+    The estimators then fold one amplitude per plane into the rows (the exact variance).
+    """
+    from .sar import (
+        BAND_GRID,
+        BAND_SMOOTH_SHARE,
+        RADIAL_NODES,
+        _radial_freq,
+        _ring_index,
+    )
+
+    B, C, H, W = raw.shape
+    K = len(RADIAL_NODES)
+    raw = raw.to(torch.float64)
+    z = periodic_component(raw)
+    z = z - z.mean((-2, -1), keepdim=True)
+
+    def ring_means(P, size):  # P (B, h, wr, C, C) on the rfft half grid of size -> (B, K, C, C), weights
+        idx, wt = _ring_index(_radial_freq(size, P.device), size[1])
+        ok = idx >= 0
+        i, ww = idx[ok], wt[ok]
+        wsum = torch.zeros(K, dtype=torch.float64, device=P.device).index_add_(0, i, ww)
+        sums = torch.zeros(P.shape[0], K, *P.shape[-2:], dtype=torch.float64, device=P.device)
+        sums.index_add_(1, i, P[:, ok] * ww[None, :, None, None])
+        return sums / wsum.clamp_min(1e-300)[None, :, None, None], wsum
+
+    Z = torch.fft.rfft2(z)
+    T, tw = ring_means(torch.einsum("bihw,bjhw->bhwij", Z, Z.conj()).real / (H * W), (H, W))
+    smooth = (torch.einsum("bihw,bjhw->bij", raw, raw) - torch.einsum("bihw,bjhw->bij", z, z)) / (H * W)
+    T[:, 0] += BAND_SMOOTH_SHARE * smooth * (H * W) / tw[0].clamp_min(1e-300)
+    bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
+    valid = (tw > 0) & (ring_means(torch.zeros(1, bgrid[0], bgrid[1] // 2 + 1, 1, 1, dtype=torch.float64,
+                                               device=raw.device), bgrid)[1] > 0)
+    Rt = T.new_zeros(B, K, C, C) + torch.eye(C, dtype=torch.float64, device=T.device)
+    for _ in range(iters):
+        G = _radial_filter(Rt, bgrid, half=True).to(Fm.dtype) @ Fm
+        S, _ = ring_means((G @ G.conj().transpose(-1, -2)).real, bgrid)
+        Sh, Si = _sym_sqrt(S), _sym_sqrt(S, inverse=True)
+        X = Si @ _sym_sqrt(Sh @ T @ Sh) @ Si
+        Rt = torch.where(valid[None, :, None, None], X @ Rt, Rt)
+    if not bool(valid.all()):  # rings with no frequency (small images): the nearest fitted node's
+        k = torch.arange(K, device=Rt.device)
+        vk = k[valid]
+        Rt = Rt[:, vk[(k[:, None] - vk[None, :]).abs().argmin(1)]] if vk.numel() else torch.eye(C).expand_as(Rt)
+    return Rt
+
+
+def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, coef: torch.Tensor,
+              cov: torch.Tensor, support: Support) -> torch.Tensor:
+    """The CAR's colour band-limit factor (:func:`fit_colour_band`) ``(B, K, C, C)``, on the colour
+    planes (``3d``) or the KL planes (``pca2d``)."""
+    from .sar import BAND_GRID
+
+    H, W = x.shape[-2:]
+    raw = x.to(torch.float64) - x.to(torch.float64).mean((-2, -1), keepdim=True)
+    if basis is not None:  # pca2d: the model's planes are the KL components
+        raw = torch.einsum("bck,bchw->bkhw", basis.to(torch.float64), raw)
+    _, inv = _det_inv(car_transfer(coef, support, (min(H, BAND_GRID), min(W, BAND_GRID)), half=True))
+
+    return fit_colour_band(raw, inv @ torch.linalg.cholesky(cov.to(torch.float64)).to(inv.dtype)[:, None, None])
 
 
 # ---------------------------------------------------------------------------- synthesis
@@ -775,18 +948,64 @@ def _guard(z: torch.Tensor, limit: float) -> None:
 
 
 def _stationary_std(params: CARParams) -> torch.Tensor:
-    """Largest marginal standard deviation of the (KL) planes, from the spectral density on a 32² grid."""
+    """Largest marginal standard deviation of the (KL) planes before the band-limit factor (what
+    the recursion itself produces), from the spectral density on a 32² grid."""
     _, inv = _det_inv(car_transfer(params.coef, params.support, (32, 32)))
     S = inv @ params.noise_cov.to(torch.complex128)[:, None, None] @ inv.conj().transpose(-1, -2)
     return torch.diagonal(S.real.mean((1, 2)), dim1=-2, dim2=-1).amax().clamp_min(0).sqrt()
 
 
-def car_synthesize(params: CARParams, size, generator: torch.Generator | None = None,
-                   margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3) -> torch.Tensor:
-    """Draw one CAR field per batch entry by the causal recursion (functional core).
+def car_synthesis_method(coef: torch.Tensor, support: Support, margin: int = DEFAULT_MARGIN,
+                         radius: torch.Tensor | None = None) -> torch.Tensor:
+    """Per batch entry, whether ``method="auto"`` synthesizes by the spectrum (True) or the recursion.
 
-    The recursion runs on ``(H + margin) × (W + 2·margin)`` from zeros and the start-up
-    margin (top, left, right) is discarded, so the output is (close to) stationary.
+    The recursion from zeros is stationary to within its start-up transient, whose amplitude
+    after the ``margin`` discarded rows decays as ``ρ^margin`` (``ρ``: the recursion's spectral
+    radius, :func:`_spectral_radius`). Where that is above :data:`BURN_IN_TOL` (``ρ`` above
+    0.866 for the default margin of 32: near-unit-root fits of band-limited images, whose
+    recursion would give 0.6–0.8× the stationary std, docs/real_textures.md) the field is drawn
+    from the exact stationary spectral density on the output torus instead. Shape: ``(B,)`` bool.
+    """
+    rad = _spectral_radius(coef, support) if radius is None else radius
+    return rad.to(torch.float64).clamp(0, 1) ** margin > BURN_IN_TOL
+
+
+def _car_spectral(params: CARParams, size: tuple[int, int], generator: torch.Generator | None) -> torch.Tensor:
+    """The torus CAR ``B Y = e`` on ``size`` by FFT: ``Ŷ_t = B_t^{-1} Σ^{1/2} ε̂_t``, DC dropped (the mean's).
+
+    Its covariance is the model's spectral density sampled on the output grid, exactly (what
+    :func:`calibrate_noise_cov` with ``window=None`` calibrates). Shape: ``(B, C, H, W)`` (KL
+    planes for ``pca2d``), in ``params.dtype``.
+    """
+    H, W = size
+    B, C = params.mean.shape
+    dt, dev = params.dtype, params.device
+    _, inv = _det_inv(car_transfer(params.coef, params.support, (H, W), half=True))  # (B, H, Wr, C, C)
+    Mr = _radial_filter(params.radial, (H, W), half=True)
+    if Mr is not None:
+        inv = Mr.to(inv.dtype) @ inv
+    L = torch.linalg.cholesky(params.noise_cov.to(torch.float64)).to(torch.complex128)
+    F = inv @ L[:, None, None]
+    eps = torch.randn(B, C, H, W, generator=generator, dtype=dt, device=dev)
+    E = torch.fft.rfft2(eps.to(torch.float64))
+    Y = torch.einsum("bhwij,bjhw->bihw", F, E)
+    Y[..., 0, 0] = 0
+    return torch.fft.irfft2(Y, s=(H, W)).to(dt)
+
+
+def car_synthesize(params: CARParams, size, generator: torch.Generator | None = None,
+                   margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3,
+                   method: str = "auto") -> torch.Tensor:
+    """Draw one CAR field per batch entry (functional core).
+
+    ``method="recursion"``: the causal recursion runs on ``(H + margin) × (W + 2·margin)`` from
+    zeros and the start-up margin (top, left, right) is discarded, so the output is (close to)
+    stationary; the output's sample mean is set to ``params.mean`` (as the torus draws': the
+    calibrated variance is the window's around its own mean). ``"spectral"``: the exact stationary spectrum on the ``H × W`` torus by FFT
+    (a periodic tile; ``B_t^{-1} Σ^{1/2}`` times white noise). ``"auto"`` (default): the
+    recursion where its start-up transient dies out within the margin, the spectrum otherwise
+    (:func:`car_synthesis_method`; :class:`CAREstimator` calibrates each fit's variance for the
+    method ``"auto"`` will use).
 
     Shape:
         returns ``(B, C, H, W)`` in ``params.dtype``.
@@ -800,6 +1019,8 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
     H, W = check_size(size)
     if not isinstance(margin, int) or margin < 0:
         raise ValueError(f"margin must be a non-negative int, got {margin!r}")
+    if method not in SYNTHESIS_METHODS:
+        raise ValueError(f"method must be one of {SYNTHESIS_METHODS}, got {method!r}")
     # A 64² grid (a subgrid of the estimator's 128² check grid, so a stabilized fit passes).
     det, rad = _validity(params.coef, params.support, (64, 64))
     if (det < tol).any() or (rad >= 1).any():
@@ -809,12 +1030,30 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
             f"(tolerance {tol:g}), recursion spectral radius {float(rad[b]):.4g} (must be < 1)")
     dt, dev = params.dtype, params.device
     B, C = params.mean.shape
-    He, We = H + margin, W + 2 * margin
-    L = torch.linalg.cholesky(params.noise_cov.to(torch.float64)).to(dt)
-    eps = torch.randn(B, He, We, C, generator=generator, dtype=dt, device=dev)
-    e = (eps @ L.transpose(1, 2)[:, None]).permute(0, 3, 1, 2)
-    limit = guard * float(_stationary_std(params))
-    z = car_recursion(params.coef, params.support, e, guard=limit)[:, :, margin:, margin:margin + W]
+    spectral = torch.full((B,), method == "spectral", dtype=torch.bool, device=dev) if method != "auto" \
+        else car_synthesis_method(params.coef, params.support, margin, rad).to(dev)
+    if bool(spectral.all()):
+        z = _car_spectral(params, (H, W), generator)
+    else:
+        # With a band-limit factor the recursion also runs a bottom margin: the factor is applied by
+        # FFT on the whole rectangle, whose wrap-around then stays in the discarded margins.
+        bottom = margin if params.radial is not None else 0
+        He, We = H + margin + bottom, W + 2 * margin
+        L = torch.linalg.cholesky(params.noise_cov.to(torch.float64)).to(dt)
+        eps = torch.randn(B, He, We, C, generator=generator, dtype=dt, device=dev)
+        e = (eps @ L.transpose(1, 2)[:, None]).permute(0, 3, 1, 2)
+        limit = guard * float(_stationary_std(params))
+        z = car_recursion(params.coef, params.support, e, guard=limit)
+        Mr = _radial_filter(params.radial, (He, We), half=True)
+        if Mr is not None:
+            Z = torch.einsum("bhwij,bjhw->bihw", Mr.to(torch.complex128), torch.fft.rfft2(z.to(torch.float64)))
+            z = torch.fft.irfft2(Z, s=(He, We)).to(dt)
+        # The window's own mean is the model's (the variance is calibrated around it, Fejér); its
+        # random offset, which the band factor's lowest ring amplifies, is not texture.
+        z = z[:, :, margin:margin + H, margin:margin + W]
+        z = z - z.mean((-2, -1), keepdim=True)
+        if bool(spectral.any()):  # a mixed batch: the near-unit-root entries from their spectrum
+            z = torch.where(spectral[:, None, None, None], _car_spectral(params, (H, W), generator), z)
     if params.basis is not None:
         return kl_inverse(z, params.mean, params.basis)
     return z + params.mean.to(dt)[..., None, None]
@@ -842,14 +1081,17 @@ class CARSynthesizer(nn.Module):
     torch.Size([1, 3, 64, 48])
     """
 
-    def __init__(self, margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3):
+    def __init__(self, margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3,
+                 method: str = "auto"):
         super().__init__()
-        self.margin, self.tol, self.guard = margin, float(tol), float(guard)
+        if method not in SYNTHESIS_METHODS:
+            raise ValueError(f"method must be one of {SYNTHESIS_METHODS}, got {method!r}")
+        self.margin, self.tol, self.guard, self.method = margin, float(tol), float(guard), method
 
     def forward(self, params: CARParams, size=(256, 256), generator: torch.Generator | None = None) -> torch.Tensor:
         if not isinstance(params, CARParams):
             raise TypeError(f"expected CARParams, got {type(params).__name__}")
-        return car_synthesize(params, size, generator, self.margin, self.tol, self.guard)
+        return car_synthesize(params, size, generator, self.margin, self.tol, self.guard, self.method)
 
     def extra_repr(self) -> str:
-        return f"margin={self.margin}, tol={self.tol:g}"
+        return f"margin={self.margin}, tol={self.tol:g}, method={self.method!r}"
