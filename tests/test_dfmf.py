@@ -107,6 +107,30 @@ def test_colour_models_round_trip(btf, tmp_path, model):
     assert err <= (3e-5 if model == 10 else 2e-6) * float(truth.abs().max()), err
 
 
+@pytest.mark.parametrize("model", sorted(COLOR_MODELS))
+def test_cpu_decoder_matches_the_torch_products(btf, tmp_path, monkeypatch, model):
+    """The CPU decoder (numpy BLAS, column blocks, worker threads) against torch.mm, on every
+    colour model, with ragged blocks and row chunks, several workers, the cosine flag, strides."""
+    from torchbtf.data import dfmf
+
+    path = tmp_path / "m.btf"
+    save_dfmf(btf, path, components=[12, 5, 3], color_model=model, dtype=torch.float32, cosine=model in (1, 3, 9))
+    monkeypatch.setattr(dfmf, "_BLOCK", 40)  # 96 pixels: blocks of 40, 40 and 16
+    monkeypatch.setattr(dfmf, "_ROWS", 5)  # 12 images: chunks of 5, 5 and 2
+    monkeypatch.setattr(dfmf, "_MIN_SPLIT", 0)
+    monkeypatch.setattr(dfmf, "_workers", lambda: 3)
+    ours, ref = DFMFSource(path), DFMFSource(path)
+    ref.cpu_backend = "torch"
+    k = torch.randperm(12, generator=torch.Generator().manual_seed(0))
+    v, l = k // 4, k % 4
+    for stride in (1, 3):
+        want = ref.read_to(v, l, torch.device("cpu"), stride)
+        got = ours.read_to(v, l, torch.device("cpu"), stride)
+        assert got.shape == want.shape == (12, 3, -(-8 // stride), -(-12 // stride)) and got.is_contiguous()
+        torch.testing.assert_close(got, want, atol=2e-6 * float(want.abs().max()), rtol=0)
+    assert ("cpu", "n3") in ours._cache and ("cpu", "f") not in ours._cache  # torch.mm's factors unused
+
+
 def test_truncation_keeps_the_leading_components(btf, tmp_path):
     x = btf.to_tensor().reshape(12, -1)
     errs = []
@@ -152,11 +176,13 @@ def test_lazy_decode_batches_subsets_and_consumers(btf, tmp_path):
     assert lazy.is_lazy and lazy.dtype == torch.float32 and lazy.encoding == "linear"
     full = lazy.to_tensor()
     v, l = torch.tensor([2, 0, 1, 2]), torch.tensor([3, 1, 1, 0])
-    torch.testing.assert_close(lazy.read_pairs(v, l), full[v, l], atol=0, rtol=0)
-    torch.testing.assert_close(lazy.view_stack(1), full[1], atol=0, rtol=0)
+    # Batches of other sizes: equal up to float32 round-off (BLAS sums in a size-dependent order).
+    tol = 1e-6 * float(full.abs().max())
+    torch.testing.assert_close(lazy.read_pairs(v, l), full[v, l], atol=tol, rtol=0)
+    torch.testing.assert_close(lazy.view_stack(1), full[1], atol=tol, rtol=0)
     sub = lazy.subset(views=[2, 0], lights=[3])
     assert sub.is_lazy and sub.shape == (2, 1, 3, 8, 12)
-    torch.testing.assert_close(sub.get(0, 0), full[2, 3], atol=0, rtol=0)
+    torch.testing.assert_close(sub.get(0, 0), full[2, 3], atol=tol, rtol=0)
     # A strided read decodes only the pixels kept, and they are the full decode's.
     for stride in (2, 5):
         part = lazy.read_stored(v, l, stride=stride)

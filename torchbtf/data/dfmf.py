@@ -407,6 +407,9 @@ class DFMFSource(ImageSource):
     """
 
     dtype = torch.float32
+    #: ``"openblas"``: on the CPU, decode with numpy's BLAS (see :func:`_decode_cpu`); ``"torch"``:
+    #: with ``torch.mm`` as on other devices (MKL: about half as fast on the AMD CPU measured).
+    cpu_backend = "openblas"
 
     def __init__(self, path: str | os.PathLike, tol: float = 0.6) -> None:
         self.path = os.fspath(path)
@@ -429,10 +432,18 @@ class DFMFSource(ImageSource):
         return s, u, sxv
 
     def _factor_pair(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(directions (V*L, K), pixels (H*W, K))`` of channel ``c``, memory-mapped."""
         _, u, sxv = self.factors(c)
         return (u, sxv) if self.header.dirs_in_u else (sxv, u)
 
+    def _colour(self, device: torch.device) -> dict[str, torch.Tensor]:
+        h = self.header
+        return {"cos": _sampling.to_vectors(h.light_angles)[:, 2].to(device=device, dtype=torch.float32),
+                "mix": _mix_matrix(h).to(device=device, dtype=torch.float32),
+                "mean": h.color_mean.to(device=device, dtype=torch.float32)}
+
     def _cached(self, device: torch.device) -> dict[str, Any]:
+        """Float32 factors on a non-CPU ``device``: ``dirs`` (V*L, K) and ``pix`` (K, H*W) per channel."""
         key = (str(device), "f")
         got = self._cache.get(key)
         if got is None:
@@ -442,11 +453,7 @@ class DFMFSource(ImageSource):
                 dirs.append(torch.from_numpy(d.astype(np.float32)).to(device))
                 # (K, H*W) contiguous: the product (N, K) @ (K, P) streams it once per batch.
                 pix.append(torch.from_numpy(np.ascontiguousarray(p.T, dtype=np.float32)).to(device))
-            h = self.header
-            got = {"dirs": dirs, "pix": pix,
-                   "cos": _sampling.to_vectors(h.light_angles)[:, 2].to(device=device, dtype=torch.float32),
-                   "mix": _mix_matrix(h).to(device=device, dtype=torch.float32),
-                   "mean": h.color_mean.to(device=device, dtype=torch.float32)}
+            got = {"dirs": dirs, "pix": pix, **self._colour(device)}
             self._cache[key] = got
         return got
 
@@ -468,15 +475,43 @@ class DFMFSource(ImageSource):
             self._cache[key] = got
         return got
 
+    def _cpu_factors(self, stride: int) -> dict[str, Any]:
+        """Float32 numpy factors for the CPU decoder, converted once from the memory map.
+
+        ``dirs[c]`` is ``(V*L, K)``; ``blocks[c]`` are the pixel factors of every ``stride``-th row
+        and column cut into :data:`_BLOCK`-pixel column blocks ``(K, w)``, each contiguous: a
+        block's product with a batch of direction rows stays in cache while it is colour-mixed.
+        """
+        key = ("cpu", f"n{stride}")
+        got = self._cache.get(key)
+        if got is None:
+            h = self.header
+            dirs, blocks = [], []
+            for c in range(h.num_channels):
+                d, p = self._factor_pair(c)
+                dirs.append(np.ascontiguousarray(d, dtype=np.float32))
+                if stride > 1:
+                    p = p.reshape(h.height, h.width, -1)[::stride, ::stride].reshape(-1, p.shape[1])
+                blocks.append([np.ascontiguousarray(p[i:i + _BLOCK].T, dtype=np.float32)
+                               for i in range(0, p.shape[0], _BLOCK)])
+            col = {k: v.numpy() for k, v in self._colour(torch.device("cpu")).items()}
+            got = {"dirs": dirs, "blocks": blocks, **col}
+            self._cache[key] = got
+        return got
+
     def read(self, v: torch.Tensor, l: torch.Tensor) -> torch.Tensor:
         return self.read_to(v, l, torch.device("cpu"))
 
     def read_to(self, v: torch.Tensor, l: torch.Tensor, device: torch.device, stride: int = 1) -> torch.Tensor:
         device = torch.device(device)
-        f = self._cached(device)
         h = self.header
-        pix = f["pix"] if stride == 1 else self._strided(device, stride)
         rows, cols = -(-h.height // stride), -(-h.width // stride)
+        if device.type == "cpu" and self.cpu_backend == "openblas":
+            out = _decode_cpu(self._cpu_factors(stride), h, v.to(torch.long).numpy(), l.to(torch.long).numpy(),
+                              rows * cols)
+            return torch.from_numpy(out).view(-1, h.out_channels, rows, cols)
+        f = self._cached(device)
+        pix = f["pix"] if stride == 1 else self._strided(device, stride)
         idx = (v.to(torch.long) * h.num_lights + l.to(torch.long)).to(device)
         n, P = int(idx.shape[0]), rows * cols
         # Each product writes its channel's rows of the (N, C, P) result in place: no copies.
@@ -487,6 +522,113 @@ class DFMFSource(ImageSource):
         if h.cosine:
             out /= f["cos"][l.to(device)].clamp(min=1e-6).view(-1, 1, 1)
         return out.view(n, h.out_channels, rows, cols)
+
+
+# Pixels per column block of the CPU decoder and images per product: a (256, 3, 1024) float32
+# tile (3 MB) stays in cache between its products and its colour mix (measured on a 16 MB L3).
+_BLOCK = 1024
+_ROWS = 256
+# Below this many multiply-adds a read is decoded on the calling thread alone.
+_MIN_SPLIT = 1 << 22
+_BLAS: Any = None
+_POOL: list = [None, 0]
+
+
+def _workers() -> int:
+    """Decoding threads: torch's intra-op thread count, so that torch.set_num_threads governs it."""
+    return torch.get_num_threads()
+
+
+def _blas_controller() -> Any:
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController  # a dependency of scikit-learn
+
+        _BLAS = ThreadpoolController()
+    return _BLAS
+
+
+def _pool(n: int) -> Any:
+    if _POOL[1] < n:
+        from concurrent.futures import ThreadPoolExecutor
+
+        if _POOL[0] is not None:
+            _POOL[0].shutdown(wait=False)
+        _POOL[0], _POOL[1] = ThreadPoolExecutor(n, thread_name_prefix="torchbtf-dfmf"), n
+    return _POOL[0]
+
+
+def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, P: int) -> np.ndarray:
+    """``(N, C', P)`` float32 images decoded with numpy's BLAS, block by block.
+
+    Every product and every colour mix runs inside numpy (OpenBLAS, one thread per call), on
+    ``torch.get_num_threads()`` worker threads that split the column blocks: no two thread pools
+    ever spin against each other, and each block's products are mixed while still in cache.
+    """
+    model, C = h.color_model, h.num_channels
+    idx = v * h.num_lights + l
+    n = int(idx.shape[0])
+    cos = f["cos"][l] if h.cosine else None
+    linear_cos = cos is not None and model in (0, 1, 4)
+    dirs = []
+    for d in f["dirs"]:
+        a = d[idx]
+        if linear_cos:  # a linear mix commutes with the per-image 1/cos: fold it into the rows
+            a /= np.maximum(cos, 1e-6)[:, None]
+        dirs.append(a)
+    out = np.empty((n, h.out_channels, P), np.float32)
+    blocks = f["blocks"]
+    nb = len(blocks[0])
+    direct = model in (0, 12)  # no mix: each product lands in its output plane
+
+    def work(ks: range) -> None:
+        y = None if direct else np.empty((min(n, _ROWS), C, _BLOCK), np.float32)
+        for k in ks:
+            p0 = k * _BLOCK
+            w = blocks[0][k].shape[1]
+            for n0 in range(0, n, _ROWS):
+                n1 = min(n0 + _ROWS, n)
+                o = out[n0:n1, :, p0:p0 + w]
+                t = o if direct else y[:n1 - n0, :, :w]
+                for c in range(C):
+                    np.matmul(dirs[c][n0:n1], blocks[c][k], out=t[:, c])
+                _undecorrelate_np(t, o, model, f["mix"], f["mean"])
+                if cos is not None and not linear_cos:
+                    o /= np.maximum(cos[n0:n1], 1e-6)[:, None, None]
+
+    workers = max(1, min(_workers(), nb))
+    if n * P * sum(d.shape[1] for d in dirs) < _MIN_SPLIT:
+        workers = 1  # a few million multiply-adds: not worth handing out
+    with _blas_controller().limit(limits=1, user_api="blas"):
+        if workers == 1:
+            work(range(nb))
+        else:
+            list(_pool(workers).map(work, [range(i, nb, workers) for i in range(workers)]))
+    return out
+
+
+def _undecorrelate_np(y: np.ndarray, out: np.ndarray, model: int, mix: np.ndarray, mean: np.ndarray) -> None:
+    """:func:`_undecorrelate` on a numpy tile: ``(n, C, w)`` ``y`` (overwritten) into ``out``."""
+    eps = DRR_EPS
+    if model in (9, 10, 11):
+        np.exp(y[:, 0], out=y[:, 0])
+        y[:, 0] -= eps
+        if model == 10:
+            sign = np.sign(y[:, 1:])
+            np.abs(y[:, 1:], out=y[:, 1:])
+            y[:, 1:] += math.log(eps)
+            np.exp(y[:, 1:], out=y[:, 1:])
+            y[:, 1:] *= sign
+        elif model == 11:
+            y[:, 1:] *= (y[:, 0] + eps)[:, None]
+    elif model == 12:
+        np.exp(y, out=y)
+        y -= eps
+    if model in (0, 12):
+        return  # y is out
+    np.matmul(mix, y, out=out)  # (3, 3) @ (n, 3, w): one small product per image
+    if model == 3:
+        out += mean[:, None]
 
 
 def _mix_matrix(h: DFMFHeader) -> torch.Tensor:
