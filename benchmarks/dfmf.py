@@ -7,9 +7,10 @@ by an SVD and its eigen-textures upsampled bilinearly: the decoded images are sm
 looking BTF images (what matters for the fit), and the factors have UBO2014's sizes (what
 matters for the timings).
 
-Run: ``.venv/bin/python benchmarks/dfmf.py [--threads 1] [--skip-fit] [--out bench_out/dfmf]``.
-Prints markdown tables. Every rate is printed beside the floor measured in the same run: a bare
-torch float32 matrix product of the same sizes (what decoding cannot beat).
+Run: ``.venv/bin/python benchmarks/dfmf.py [--threads 1 2] [--skip-fit] [--decode-only] [--out bench_out/dfmf]``.
+Prints markdown tables. Every rate is printed beside the floor measured in the same run: the
+bare float32 matrix products of the same sizes, in numpy's OpenBLAS and in torch's MKL, with
+the same thread count (what decoding cannot beat), and the load average of the machine.
 """
 
 from __future__ import annotations
@@ -22,8 +23,10 @@ import subprocess
 import sys
 import time
 
+import numpy as np
 import torch
 import torch.nn.functional as F
+from threadpoolctl import threadpool_limits
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), ".."))
 
@@ -71,31 +74,69 @@ def open_time(path: str) -> tuple[float, float]:
 
 
 def decode_rates(path: str, batches: list[int], threads: list[int], repeats: int = 7) -> list[list]:
-    """Decoded images/s of random pairs beside the bare products, timed alternately (load drifts)."""
+    """Decoded images/s of random pairs beside the bare products, timed alternately (load drifts).
+
+    Per (threads, batch): the decoder (numpy's OpenBLAS, the default on the CPU), the torch.mm
+    decoder it replaced (``cpu_backend="torch"``), and the floor: the same three products
+    ``(N, K) @ (K, H*W)`` into a preallocated output, in OpenBLAS and in torch (MKL), with the
+    same thread count; the better of the two is the floor the ratio is taken against.
+    """
     btf = load_btf(path)
-    V, L = btf.shape[:2]
     g = torch.Generator().manual_seed(0)
-    src = btf.source
-    src.read(torch.tensor([0]), torch.tensor([0]))  # first use converts the pixel factors (timed apart)
-    pix = src._cached(torch.device("cpu"))["pix"]
     rows = []
     for nt in threads:
         torch.set_num_threads(nt)
         for n in batches:
-            k = torch.randint(0, V * L, (n,), generator=g)
-            v, l, a = k // L, k % L, torch.randn(n, K, generator=g)
-            t_dec, t_mm = [], []
-            for _ in range(repeats + 1):
-                t = time.perf_counter()
-                btf.read_pairs(v, l)
-                t_dec.append(time.perf_counter() - t)
-                t = time.perf_counter()
-                for p in pix:
-                    a @ p
-                t_mm.append(time.perf_counter() - t)
-            d, m = statistics.median(t_dec[1:]), statistics.median(t_mm[1:])
-            rows.append([nt, n, f"{n / d:.0f}", f"{n / m:.0f}", f"{m / d:.2f}"])
+            rows.append(_rate_row(btf, nt, n, g, repeats))
+    btf.source.cpu_backend = "openblas"
     return rows
+
+
+def _rate_row(btf, nt: int, n: int, g: torch.Generator, repeats: int) -> list:
+    V, L = btf.shape[:2]
+    src = btf.source
+    k = torch.randint(0, V * L, (n,), generator=g)
+    v, l = k // L, k % L
+    for backend in ("torch", "openblas"):  # first use converts the factors (timed apart)
+        src.cpu_backend = backend
+        btf.read_pairs(v[:2], l[:2])
+    f = src._cpu_factors(1)
+    a = [d[k.numpy()] for d in f["dirs"]]
+    pix = [np.ascontiguousarray(np.concatenate(b, axis=1)) for b in f["blocks"]]
+    out = np.empty((n, pix[0].shape[1]), np.float32)
+    ta, tp, to = [torch.from_numpy(x) for x in a], [torch.from_numpy(x) for x in pix], torch.from_numpy(out)
+    flops = 2 * n * sum(p.shape[0] * p.shape[1] for p in pix)
+
+    def floor_np() -> None:
+        with threadpool_limits(nt, user_api="blas"):
+            for x, p in zip(a, pix):
+                np.matmul(x, p, out=out)
+
+    def floor_torch() -> None:
+        for x, p in zip(ta, tp):
+            torch.mm(x, p, out=to)
+
+    def decode(backend: str) -> None:
+        src.cpu_backend = backend
+        btf.read_pairs(v, l)
+
+    runs = {"ob": lambda: decode("openblas"), "mm": lambda: decode("torch"), "fnp": floor_np, "fmm": floor_torch}
+    t: dict[str, list[float]] = {key: [] for key in runs}
+    for _ in range(repeats + 1):
+        for key, fn in runs.items():
+            t0 = time.perf_counter()
+            fn()
+            t[key].append(time.perf_counter() - t0)
+    m = {key: statistics.median(x[1:]) for key, x in t.items()}
+    best = min(m["fnp"], m["fmm"])
+    return [nt, n, f"{n / m['ob']:.0f}", f"{flops / m['ob'] / 1e9:.1f}", f"{n / m['mm']:.0f}",
+            f"{n / m['fnp']:.0f} ({flops / m['fnp'] / 1e9:.1f})", f"{n / m['fmm']:.0f} ({flops / m['fmm'] / 1e9:.1f})",
+            f"{best / m['ob']:.2f}"]
+
+
+DECODE_COLUMNS = ["threads", "batch", "decoded images/s", "decode GFLOP/s", "before: torch.mm decode images/s",
+                  "floor: OpenBLAS products images/s (GFLOP/s)", "floor: torch.mm products images/s (GFLOP/s)",
+                  "decode / best floor"]
 
 
 def fit_memory(path: str, clusters: int, levels: int) -> dict:
@@ -117,17 +158,33 @@ print(json.dumps({{"seconds": dt, "maxrss_kb": resource.getrusage(resource.RUSAG
     return json.loads(out.strip().splitlines()[-1])
 
 
+def decode_table(path: str, size: int, threads: list[int]) -> None:
+    print(f"\n### decode rate, {size}x{size} images (3 channels, {K} components each), CPU\n")
+    load = os.getloadavg()[0]
+    rate = decode_rates(path, [64, 256], threads)
+    print(table(rate, DECODE_COLUMNS))
+    print(f"\nload average (1 min) before / after: {load:.2f} / {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs "
+          "(other processes share the cores: compare the ratios)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", default=os.path.join("bench_out", "dfmf"))
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2])
     ap.add_argument("--skip-fit", action="store_true")
+    ap.add_argument("--decode-only", action="store_true",
+                    help="only the 256x256 file (its factors from a 256x256 upsampling) and its decode rates")
     ap.add_argument("--clusters", type=int, default=20)
     ap.add_argument("--levels", type=int, default=3)
     a = ap.parse_args()
     os.makedirs(a.out, exist_ok=True)
     torch.set_num_threads(a.threads[0])
     print(f"machine: {machine()}")
+    if a.decode_only:
+        p256 = os.path.join(a.out, "ubo2014_256.btf")
+        build(p256, 256, factors(256))
+        decode_table(p256, 256, a.threads)
+        return
     t = time.perf_counter()
     us, sxvs, dirs = factors(400)
     print(f"factors of a synthetic 151x151 BTF (48x48 rendered, SVD, upsampled): {time.perf_counter() - t:.1f} s")
@@ -151,10 +208,7 @@ def main() -> None:
     print(table(rows, ["synthetic DFMF", "file MiB", "load_btf ms (median of 5)", "load_btf ms (fresh process)"]))
 
     for p, size in ((p256, 256), (p400, 400)):
-        print(f"\n### decode rate, {size}x{size} images (3 channels, {K} components each), CPU\n")
-        rate = decode_rates(p, [64, 256], a.threads)
-        print(table(rate, ["threads", "batch", "decoded images/s", "floor: bare matmul images/s",
-                           "decode / floor"]))
+        decode_table(p, size, a.threads)
     torch.set_num_threads(a.threads[0])
 
     if not a.skip_fit:

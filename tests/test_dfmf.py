@@ -118,16 +118,17 @@ def test_cpu_decoder_matches_the_torch_products(btf, tmp_path, monkeypatch, mode
     monkeypatch.setattr(dfmf, "_BLOCK", 40)  # 96 pixels: blocks of 40, 40 and 16
     monkeypatch.setattr(dfmf, "_ROWS", 5)  # 12 images: chunks of 5, 5 and 2
     monkeypatch.setattr(dfmf, "_MIN_SPLIT", 0)
-    monkeypatch.setattr(dfmf, "_workers", lambda: 3)
     ours, ref = DFMFSource(path), DFMFSource(path)
     ref.cpu_backend = "torch"
     k = torch.randperm(12, generator=torch.Generator().manual_seed(0))
     v, l = k // 4, k % 4
-    for stride in (1, 3):
-        want = ref.read_to(v, l, torch.device("cpu"), stride)
-        got = ours.read_to(v, l, torch.device("cpu"), stride)
-        assert got.shape == want.shape == (12, 3, -(-8 // stride), -(-12 // stride)) and got.is_contiguous()
-        torch.testing.assert_close(got, want, atol=2e-6 * float(want.abs().max()), rtol=0)
+    for workers in (1, 3):  # the calling thread alone (torch's mix kernels), or 3 workers (numpy's)
+        monkeypatch.setattr(dfmf, "_workers", lambda w=workers: w)
+        for stride in (1, 3):
+            want = ref.read_to(v, l, torch.device("cpu"), stride)
+            got = ours.read_to(v, l, torch.device("cpu"), stride)
+            assert got.shape == want.shape == (12, 3, -(-8 // stride), -(-12 // stride)) and got.is_contiguous()
+            torch.testing.assert_close(got, want, atol=2e-6 * float(want.abs().max()), rtol=0)
     assert ("cpu", "n3") in ours._cache and ("cpu", "f") not in ours._cache  # torch.mm's factors unused
 
 

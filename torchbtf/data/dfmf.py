@@ -581,7 +581,11 @@ def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, 
     nb = len(blocks[0])
     direct = model in (0, 12)  # no mix: each product lands in its output plane
 
-    def work(ks: range) -> None:
+    # On the calling thread a linear mix runs as torch's fused a + alpha * b kernels (a third
+    # faster than numpy's); worker threads keep to numpy, whose kernels start no thread pool.
+    program = _mix_program(f["mix"]) if model in (1, 3, 4) else None
+
+    def work(ks: range, inline: bool = False) -> None:
         y = None if direct else np.empty((min(n, _ROWS), C, _BLOCK), np.float32)
         for k in ks:
             p0 = k * _BLOCK
@@ -592,7 +596,10 @@ def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, 
                 t = o if direct else y[:n1 - n0, :, :w]
                 for c in range(C):
                     np.matmul(dirs[c][n0:n1], blocks[c][k], out=t[:, c])
-                _undecorrelate_np(t, o, model, f["mix"], f["mean"])
+                if inline and program is not None:
+                    _mix_torch(torch.from_numpy(t), torch.from_numpy(o), program, f["mean"] if model == 3 else None)
+                else:
+                    _undecorrelate_np(t, o, model, f["mix"], f["mean"])
                 if cos is not None and not linear_cos:
                     o /= np.maximum(cos[n0:n1], 1e-6)[:, None, None]
 
@@ -601,10 +608,33 @@ def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, 
         workers = 1  # a few million multiply-adds: not worth handing out
     with _blas_controller().limit(limits=1, user_api="blas"):
         if workers == 1:
-            work(range(nb))
+            work(range(nb), inline=True)
         else:
             list(_pool(workers).map(work, [range(i, nb, workers) for i in range(workers)]))
     return out
+
+
+def _mix_program(mix: np.ndarray) -> list[list[tuple[int, float]]]:
+    """Per output channel, its (input channel, coefficient) terms, zeros dropped."""
+    return [[(c, float(m)) for c, m in enumerate(row) if m != 0.0] for row in mix]
+
+
+def _mix_torch(y: torch.Tensor, out: torch.Tensor, program: list, mean: np.ndarray | None) -> None:
+    """``out[:, j] = sum_c mix[j, c] * y[:, c] (+ mean[j])`` in fused torch kernels; ``(n, C, w)`` tiles."""
+    for j, terms in enumerate(program):
+        o = out[:, j]
+        if not terms:
+            o.zero_()
+        elif terms[0][1] == 1.0 and len(terms) > 1:
+            torch.add(y[:, terms[0][0]], y[:, terms[1][0]], alpha=terms[1][1], out=o)
+            terms = terms[2:]
+        else:
+            torch.mul(y[:, terms[0][0]], terms[0][1], out=o)
+            terms = terms[1:]
+        for c, m in terms:
+            o.add_(y[:, c], alpha=m)
+        if mean is not None:
+            o.add_(float(mean[j]))
 
 
 def _undecorrelate_np(y: np.ndarray, out: np.ndarray, model: int, mix: np.ndarray, mean: np.ndarray) -> None:
