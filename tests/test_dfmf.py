@@ -132,6 +132,25 @@ def test_cpu_decoder_matches_the_torch_products(btf, tmp_path, monkeypatch, mode
     assert ("cpu", "n3") in ours._cache and ("cpu", "f") not in ours._cache  # torch.mm's factors unused
 
 
+def test_cpu_results_are_reused_only_once_dropped(btf, tmp_path):
+    path = tmp_path / "r.btf"
+    save_dfmf(btf, path, components=6, dtype=torch.float32)
+    src = DFMFSource(path)
+    v, l, w = torch.tensor([0, 2, 1]), torch.tensor([3, 0, 1]), torch.tensor([1, 1, 2])
+    a = src.read(v, l)
+    first = a.clone()
+    view = src.read(v, w)[1]  # a view keeps its whole batch alive
+    kept = view.clone()
+    b = src.read(w, l)
+    assert len({a.data_ptr(), view.data_ptr() - view.storage_offset() * 4, b.data_ptr()}) == 3
+    ptr = b.data_ptr()
+    del b
+    c = src.read(v, l)  # b's memory, b being gone: the same pixels as a fresh decode
+    assert c.data_ptr() == ptr and torch.equal(c, first)
+    assert src.read(v[:2], l[:2]).data_ptr() != ptr  # another shape: a fresh array
+    assert torch.equal(a, first) and torch.equal(view, kept)
+
+
 def test_truncation_keeps_the_leading_components(btf, tmp_path):
     x = btf.to_tensor().reshape(12, -1)
     errs = []

@@ -56,6 +56,8 @@ from __future__ import annotations
 import math
 import os
 import struct
+import sys
+import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -420,6 +422,7 @@ class DFMFSource(ImageSource):
         self.shape = (h.num_views, h.num_lights, h.out_channels, h.height, h.width)
         self.nbytes_stored = int(self._mm.shape[0])
         self._cache: dict[tuple[str, str], Any] = {}
+        self._spare: np.ndarray | None = None  # the last CPU result, reused once nobody holds it
 
     # ---- raw factors (numpy views of the memory map)
     def factors(self, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -507,8 +510,15 @@ class DFMFSource(ImageSource):
         h = self.header
         rows, cols = -(-h.height // stride), -(-h.width // stride)
         if device.type == "cpu" and self.cpu_backend == "openblas":
-            out = _decode_cpu(self._cpu_factors(stride), h, v.to(torch.long).numpy(), l.to(torch.long).numpy(),
-                              rows * cols)
+            shape = (int(v.shape[0]), h.out_channels, rows * cols)
+            with _SPARE_LOCK:
+                out, self._spare = self._spare, None
+            # The previous result's memory, if it was dropped (only this frame holds it): a fresh
+            # array costs its page faults, a tenth of a decode of 256 images of 256x256.
+            if out is None or out.shape != shape or sys.getrefcount(out) > 2:
+                out = np.empty(shape, np.float32)
+            _decode_cpu(self._cpu_factors(stride), h, v.to(torch.long).numpy(), l.to(torch.long).numpy(), out)
+            self._spare = out
             return torch.from_numpy(out).view(-1, h.out_channels, rows, cols)
         f = self._cached(device)
         pix = f["pix"] if stride == 1 else self._strided(device, stride)
@@ -532,6 +542,7 @@ _ROWS = 256
 _MIN_SPLIT = 1 << 22
 _BLAS: Any = None
 _POOL: list = [None, 0]
+_SPARE_LOCK = threading.Lock()
 
 
 def _workers() -> int:
@@ -558,8 +569,8 @@ def _pool(n: int) -> Any:
     return _POOL[0]
 
 
-def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, P: int) -> np.ndarray:
-    """``(N, C', P)`` float32 images decoded with numpy's BLAS, block by block.
+def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, out: np.ndarray) -> None:
+    """``(N, C', P)`` float32 images decoded into ``out`` with numpy's BLAS, block by block.
 
     Every product and every colour mix runs inside numpy (OpenBLAS, one thread per call), on
     ``torch.get_num_threads()`` worker threads that split the column blocks: no two thread pools
@@ -576,7 +587,7 @@ def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, 
         if linear_cos:  # a linear mix commutes with the per-image 1/cos: fold it into the rows
             a /= np.maximum(cos, 1e-6)[:, None]
         dirs.append(a)
-    out = np.empty((n, h.out_channels, P), np.float32)
+    P = out.shape[2]
     blocks = f["blocks"]
     nb = len(blocks[0])
     direct = model in (0, 12)  # no mix: each product lands in its output plane
@@ -611,7 +622,6 @@ def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, 
             work(range(nb), inline=True)
         else:
             list(_pool(workers).map(work, [range(i, nb, workers) for i in range(workers)]))
-    return out
 
 
 def _mix_program(mix: np.ndarray) -> list[list[tuple[int, float]]]:
