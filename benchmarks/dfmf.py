@@ -122,19 +122,23 @@ def _rate_row(btf, nt: int, n: int, g: torch.Generator, repeats: int) -> list:
 
     runs = {"ob": lambda: decode("openblas"), "mm": lambda: decode("torch"), "fnp": floor_np, "fmm": floor_torch}
     t: dict[str, list[float]] = {key: [] for key in runs}
+    cpu: list[float] = []
     for _ in range(repeats + 1):
         for key, fn in runs.items():
-            t0 = time.perf_counter()
+            c0, t0 = time.process_time(), time.perf_counter()
             fn()
             t[key].append(time.perf_counter() - t0)
+            if key == "ob":
+                cpu.append(time.process_time() - c0)
     m = {key: statistics.median(x[1:]) for key, x in t.items()}
     best = min(m["fnp"], m["fmm"])
-    return [nt, n, f"{n / m['ob']:.0f}", f"{flops / m['ob'] / 1e9:.1f}", f"{n / m['mm']:.0f}",
+    return [nt, n, f"{n / m['ob']:.0f}", f"{n / statistics.median(cpu[1:]):.0f}", f"{flops / m['ob'] / 1e9:.1f}",
+            f"{n / m['mm']:.0f}",
             f"{n / m['fnp']:.0f} ({flops / m['fnp'] / 1e9:.1f})", f"{n / m['fmm']:.0f} ({flops / m['fmm'] / 1e9:.1f})",
             f"{best / m['ob']:.2f}"]
 
 
-DECODE_COLUMNS = ["threads", "batch", "decoded images/s", "decode GFLOP/s", "before: torch.mm decode images/s",
+DECODE_COLUMNS = ["threads", "batch", "decoded images/s", "decoded images per CPU-second", "decode GFLOP/s", "before: torch.mm decode images/s",
                   "floor: OpenBLAS products images/s (GFLOP/s)", "floor: torch.mm products images/s (GFLOP/s)",
                   "decode / best floor"]
 

@@ -5,7 +5,9 @@ colour channel ``c``, the factors of the ``(V*L) x (H*W)`` matrix of its values:
 ``X_c = U_c @ SxV_c.T`` with ``SxV_c = V_c * S_c`` (right singular vectors scaled by the
 singular values). An image is one row of ``X_c`` per channel followed by the inverse colour
 transform. :func:`load_dfmf` memory-maps the file and decodes images on demand, in batches, as
-one matrix product per channel in torch on the BTF's device: the BTF is never materialised.
+one matrix product per channel on the BTF's device (torch on a GPU; on the CPU numpy's
+OpenBLAS, which ran these products 1.7 times as fast as torch's MKL on the AMD EPYC measured),
+then the inverse colour transform: the BTF is never materialised.
 
 File layout (little-endian; learned from the public descriptions of Bonn's btflib and of
 pysmtb's reader)::
@@ -394,6 +396,12 @@ class DFMFSource(ImageSource):
     device on first use and cached there (``sum_c K_c * H * W * 4`` bytes: 190 MB for
     UBO2014's 400x400 and 100 components); the images themselves are never all decoded.
 
+    On the CPU (``cpu_backend = "openblas"``, the default) the products run in numpy's
+    OpenBLAS, one thread per call, over 1024-pixel column blocks split between
+    ``torch.get_num_threads()`` worker threads, each block's three products colour-mixed while
+    in cache; the memory of the previous result is reused once the caller has dropped it.
+    ``cpu_backend = "torch"`` decodes with ``torch.mm`` as on other devices.
+
     Shape:
         ``read_to(v (N,), l (N,), device, stride)`` -> ``(N, C, ceil(H / stride), ceil(W / stride))``.
 
@@ -410,7 +418,7 @@ class DFMFSource(ImageSource):
 
     dtype = torch.float32
     #: ``"openblas"``: on the CPU, decode with numpy's BLAS (see :func:`_decode_cpu`); ``"torch"``:
-    #: with ``torch.mm`` as on other devices (MKL: about half as fast on the AMD CPU measured).
+    #: with ``torch.mm`` as on other devices (its MKL products: 0.6 times as fast on the AMD EPYC measured).
     cpu_backend = "openblas"
 
     def __init__(self, path: str | os.PathLike, tol: float = 0.6) -> None:
