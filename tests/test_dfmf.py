@@ -1,3 +1,5 @@
+import os
+import signal
 import struct
 
 import numpy as np
@@ -149,6 +151,35 @@ def test_cpu_results_are_reused_only_once_dropped(btf, tmp_path):
     assert c.data_ptr() == ptr and torch.equal(c, first)
     assert src.read(v[:2], l[:2]).data_ptr() != ptr  # another shape: a fresh array
     assert torch.equal(a, first) and torch.equal(view, kept)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+@pytest.mark.filterwarnings("ignore:This process .* is multi-threaded:DeprecationWarning")
+def test_worker_threads_are_made_anew_in_a_forked_child(btf, tmp_path, monkeypatch):
+    """A DataLoader-style fork after a threaded decode: the child's pool has no threads left."""
+    from torchbtf.data import dfmf
+
+    path = tmp_path / "f.btf"
+    save_dfmf(btf, path, components=6, dtype=torch.float32)
+    monkeypatch.setattr(dfmf, "_MIN_SPLIT", 0)
+    monkeypatch.setattr(dfmf, "_BLOCK", 16)
+    monkeypatch.setattr(dfmf, "_workers", lambda: 2)
+    src = DFMFSource(path)
+    want = src.read(torch.tensor([0, 1]), torch.tensor([2, 3])).clone()
+    parent_pool = dfmf._pool(2)
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child reports through its exit status
+        ok = False
+        signal.alarm(60)  # a hang (work queued to threads that are gone) ends the child, not the suite
+        try:
+            # The parent's pool may not run anything here (its idle count says threads that the
+            # fork did not copy): the child gets its own.
+            ok = torch.equal(src.read(torch.tensor([0, 1]), torch.tensor([2, 3])), want)
+            ok = ok and dfmf._pool(2) is not parent_pool
+        finally:
+            os._exit(0 if ok else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
 
 
 def test_truncation_keeps_the_leading_components(btf, tmp_path):

@@ -549,7 +549,7 @@ _ROWS = 256
 # Below this many multiply-adds a read is decoded on the calling thread alone.
 _MIN_SPLIT = 1 << 22
 _BLAS: Any = None
-_POOL: list = [None, 0]
+_POOL: list = [None, 0, 0]  # executor, workers, the process that made it
 _SPARE_LOCK = threading.Lock()
 
 
@@ -568,12 +568,13 @@ def _blas_controller() -> Any:
 
 
 def _pool(n: int) -> Any:
-    if _POOL[1] < n:
+    """A thread pool of at least ``n`` workers, made anew in a forked child (whose threads are gone)."""
+    if _POOL[1] < n or _POOL[2] != os.getpid():
         from concurrent.futures import ThreadPoolExecutor
 
-        if _POOL[0] is not None:
+        if _POOL[0] is not None and _POOL[2] == os.getpid():
             _POOL[0].shutdown(wait=False)
-        _POOL[0], _POOL[1] = ThreadPoolExecutor(n, thread_name_prefix="torchbtf-dfmf"), n
+        _POOL[:] = [ThreadPoolExecutor(n, thread_name_prefix="torchbtf-dfmf"), n, os.getpid()]
     return _POOL[0]
 
 
