@@ -581,9 +581,12 @@ def _pool(n: int) -> Any:
 def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, out: np.ndarray) -> None:
     """``(N, C', P)`` float32 images decoded into ``out`` with numpy's BLAS, block by block.
 
-    Every product and every colour mix runs inside numpy (OpenBLAS, one thread per call), on
-    ``torch.get_num_threads()`` worker threads that split the column blocks: no two thread pools
-    ever spin against each other, and each block's products are mixed while still in cache.
+    Every product runs in numpy's OpenBLAS, held at one thread per call for the duration (for
+    the whole process: numpy's BLAS elsewhere is single-threaded meanwhile). With more than one
+    of ``torch.get_num_threads()`` the column blocks are split between worker threads that mix
+    colours in numpy too, so that no two thread pools ever spin against each other (torch's
+    OpenMP pool and OpenBLAS's slowed each other 2-20 times when mixed); alone, the calling
+    thread mixes with torch's kernels. Each block's products are mixed while still in cache.
     """
     model, C = h.color_model, h.num_channels
     idx = v * h.num_lights + l
