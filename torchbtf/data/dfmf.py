@@ -585,7 +585,7 @@ def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, 
     the whole process: numpy's BLAS elsewhere is single-threaded meanwhile). With more than one
     of ``torch.get_num_threads()`` the column blocks are split between worker threads that mix
     colours in numpy too, so that no two thread pools ever spin against each other (torch's
-    OpenMP pool and OpenBLAS's slowed each other 2-20 times when mixed); alone, the calling
+    OpenMP pool and OpenBLAS's, both spinning, slowed each other when mixed); alone, the calling
     thread mixes with torch's kernels. Each block's products are mixed while still in cache.
     """
     model, C = h.color_model, h.num_channels
