@@ -608,7 +608,7 @@ def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, 
     # faster than numpy's); worker threads keep to numpy, whose kernels start no thread pool.
     program = _mix_program(f["mix"]) if model in (1, 3, 4) else None
 
-    def work(ks: range, inline: bool = False) -> None:
+    def work(ks: Any, inline: bool = False) -> None:
         y = None if direct else np.empty((min(n, _ROWS), C, _BLOCK), np.float32)
         for k in ks:
             p0 = k * _BLOCK
@@ -633,7 +633,20 @@ def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, 
         if workers == 1:
             work(range(nb), inline=True)
         else:
-            list(_pool(workers).map(work, [range(i, nb, workers) for i in range(workers)]))
+            # Each worker takes the next block from a shared counter: on a loaded machine a
+            # descheduled worker leaves the blocks it has not begun to the others.
+            counter, lock = [0], threading.Lock()
+
+            def take() -> Any:
+                while True:
+                    with lock:
+                        k = counter[0]
+                        counter[0] += 1
+                    if k >= nb:
+                        return
+                    yield k
+
+            list(_pool(workers).map(lambda _: work(take()), range(workers)))
 
 
 def _mix_program(mix: np.ndarray) -> list[list[tuple[int, float]]]:
