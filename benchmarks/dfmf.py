@@ -138,9 +138,9 @@ def _rate_row(btf, nt: int, n: int, g: torch.Generator, repeats: int) -> list:
             f"{best / m['ob']:.2f}"]
 
 
-DECODE_COLUMNS = ["threads", "batch", "decoded images/s", "decoded images per CPU-second", "decode GFLOP/s", "before: torch.mm decode images/s",
-                  "floor: OpenBLAS products images/s (GFLOP/s)", "floor: torch.mm products images/s (GFLOP/s)",
-                  "decode / best floor"]
+DECODE_COLUMNS = ["threads", "batch", "decoded images/s", "decoded images per CPU-second", "decode GFLOP/s",
+                  "before: torch.mm decode images/s", "floor: OpenBLAS products images/s (GFLOP/s)",
+                  "floor: torch.mm products images/s (GFLOP/s)", "decode / best floor"]
 
 
 def fit_memory(path: str, clusters: int, levels: int) -> dict:
