@@ -5,7 +5,9 @@ colour channel ``c``, the factors of the ``(V*L) x (H*W)`` matrix of its values:
 ``X_c = U_c @ SxV_c.T`` with ``SxV_c = V_c * S_c`` (right singular vectors scaled by the
 singular values). An image is one row of ``X_c`` per channel followed by the inverse colour
 transform. :func:`load_dfmf` memory-maps the file and decodes images on demand, in batches, as
-one matrix product per channel in torch on the BTF's device: the BTF is never materialised.
+one matrix product per channel on the BTF's device (torch on a GPU; on the CPU numpy's
+OpenBLAS, which ran these products 1.7 times as fast as torch's MKL on the AMD EPYC measured),
+then the inverse colour transform: the BTF is never materialised.
 
 File layout (little-endian; learned from the public descriptions of Bonn's btflib and of
 pysmtb's reader)::
@@ -56,6 +58,8 @@ from __future__ import annotations
 import math
 import os
 import struct
+import sys
+import threading
 from collections.abc import Sequence
 from typing import Any
 
@@ -392,6 +396,12 @@ class DFMFSource(ImageSource):
     device on first use and cached there (``sum_c K_c * H * W * 4`` bytes: 190 MB for
     UBO2014's 400x400 and 100 components); the images themselves are never all decoded.
 
+    On the CPU (``cpu_backend = "openblas"``, the default) the products run in numpy's
+    OpenBLAS, one thread per call, over 1024-pixel column blocks split between
+    ``torch.get_num_threads()`` worker threads, each block's three products colour-mixed while
+    in cache; the memory of the previous result is reused once the caller has dropped it.
+    ``cpu_backend = "torch"`` decodes with ``torch.mm`` as on other devices.
+
     Shape:
         ``read_to(v (N,), l (N,), device, stride)`` -> ``(N, C, ceil(H / stride), ceil(W / stride))``.
 
@@ -407,6 +417,9 @@ class DFMFSource(ImageSource):
     """
 
     dtype = torch.float32
+    #: ``"openblas"``: on the CPU, decode with numpy's BLAS (see :func:`_decode_cpu`); ``"torch"``:
+    #: with ``torch.mm`` as on other devices (its MKL products: 0.6 times as fast on the AMD EPYC measured).
+    cpu_backend = "openblas"
 
     def __init__(self, path: str | os.PathLike, tol: float = 0.6) -> None:
         self.path = os.fspath(path)
@@ -417,6 +430,7 @@ class DFMFSource(ImageSource):
         self.shape = (h.num_views, h.num_lights, h.out_channels, h.height, h.width)
         self.nbytes_stored = int(self._mm.shape[0])
         self._cache: dict[tuple[str, str], Any] = {}
+        self._spare: np.ndarray | None = None  # the last CPU result, reused once nobody holds it
 
     # ---- raw factors (numpy views of the memory map)
     def factors(self, c: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -429,10 +443,18 @@ class DFMFSource(ImageSource):
         return s, u, sxv
 
     def _factor_pair(self, c: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(directions (V*L, K), pixels (H*W, K))`` of channel ``c``, memory-mapped."""
         _, u, sxv = self.factors(c)
         return (u, sxv) if self.header.dirs_in_u else (sxv, u)
 
+    def _colour(self, device: torch.device) -> dict[str, torch.Tensor]:
+        h = self.header
+        return {"cos": _sampling.to_vectors(h.light_angles)[:, 2].to(device=device, dtype=torch.float32),
+                "mix": _mix_matrix(h).to(device=device, dtype=torch.float32),
+                "mean": h.color_mean.to(device=device, dtype=torch.float32)}
+
     def _cached(self, device: torch.device) -> dict[str, Any]:
+        """Float32 factors on a non-CPU ``device``: ``dirs`` (V*L, K) and ``pix`` (K, H*W) per channel."""
         key = (str(device), "f")
         got = self._cache.get(key)
         if got is None:
@@ -442,11 +464,7 @@ class DFMFSource(ImageSource):
                 dirs.append(torch.from_numpy(d.astype(np.float32)).to(device))
                 # (K, H*W) contiguous: the product (N, K) @ (K, P) streams it once per batch.
                 pix.append(torch.from_numpy(np.ascontiguousarray(p.T, dtype=np.float32)).to(device))
-            h = self.header
-            got = {"dirs": dirs, "pix": pix,
-                   "cos": _sampling.to_vectors(h.light_angles)[:, 2].to(device=device, dtype=torch.float32),
-                   "mix": _mix_matrix(h).to(device=device, dtype=torch.float32),
-                   "mean": h.color_mean.to(device=device, dtype=torch.float32)}
+            got = {"dirs": dirs, "pix": pix, **self._colour(device)}
             self._cache[key] = got
         return got
 
@@ -468,15 +486,50 @@ class DFMFSource(ImageSource):
             self._cache[key] = got
         return got
 
+    def _cpu_factors(self, stride: int) -> dict[str, Any]:
+        """Float32 numpy factors for the CPU decoder, converted once from the memory map.
+
+        ``dirs[c]`` is ``(V*L, K)``; ``blocks[c]`` are the pixel factors of every ``stride``-th row
+        and column cut into :data:`_BLOCK`-pixel column blocks ``(K, w)``, each contiguous: a
+        block's product with a batch of direction rows stays in cache while it is colour-mixed.
+        """
+        key = ("cpu", f"n{stride}")
+        got = self._cache.get(key)
+        if got is None:
+            h = self.header
+            dirs, blocks = [], []
+            for c in range(h.num_channels):
+                d, p = self._factor_pair(c)
+                dirs.append(np.ascontiguousarray(d, dtype=np.float32))
+                if stride > 1:
+                    p = p.reshape(h.height, h.width, -1)[::stride, ::stride].reshape(-1, p.shape[1])
+                blocks.append([np.ascontiguousarray(p[i:i + _BLOCK].T, dtype=np.float32)
+                               for i in range(0, p.shape[0], _BLOCK)])
+            col = {k: v.numpy() for k, v in self._colour(torch.device("cpu")).items()}
+            got = {"dirs": dirs, "blocks": blocks, **col}
+            self._cache[key] = got
+        return got
+
     def read(self, v: torch.Tensor, l: torch.Tensor) -> torch.Tensor:
         return self.read_to(v, l, torch.device("cpu"))
 
     def read_to(self, v: torch.Tensor, l: torch.Tensor, device: torch.device, stride: int = 1) -> torch.Tensor:
         device = torch.device(device)
-        f = self._cached(device)
         h = self.header
-        pix = f["pix"] if stride == 1 else self._strided(device, stride)
         rows, cols = -(-h.height // stride), -(-h.width // stride)
+        if device.type == "cpu" and self.cpu_backend == "openblas":
+            shape = (int(v.shape[0]), h.out_channels, rows * cols)
+            with _SPARE_LOCK:
+                out, self._spare = self._spare, None
+            # The previous result's memory, if it was dropped (only this frame holds it): a fresh
+            # array costs its page faults, a tenth of a decode of 256 images of 256x256.
+            if out is None or out.shape != shape or sys.getrefcount(out) > 2:
+                out = np.empty(shape, np.float32)
+            _decode_cpu(self._cpu_factors(stride), h, v.to(torch.long).numpy(), l.to(torch.long).numpy(), out)
+            self._spare = out
+            return torch.from_numpy(out).view(-1, h.out_channels, rows, cols)
+        f = self._cached(device)
+        pix = f["pix"] if stride == 1 else self._strided(device, stride)
         idx = (v.to(torch.long) * h.num_lights + l.to(torch.long)).to(device)
         n, P = int(idx.shape[0]), rows * cols
         # Each product writes its channel's rows of the (N, C, P) result in place: no copies.
@@ -487,6 +540,160 @@ class DFMFSource(ImageSource):
         if h.cosine:
             out /= f["cos"][l.to(device)].clamp(min=1e-6).view(-1, 1, 1)
         return out.view(n, h.out_channels, rows, cols)
+
+
+# Pixels per column block of the CPU decoder and images per product: a (256, 3, 1024) float32
+# tile (3 MB) stays in cache between its products and its colour mix (measured on a 16 MB L3).
+_BLOCK = 1024
+_ROWS = 256
+# Below this many multiply-adds a read is decoded on the calling thread alone.
+_MIN_SPLIT = 1 << 22
+_BLAS: Any = None
+_POOL: list = [None, 0, 0]  # executor, workers, the process that made it
+_SPARE_LOCK = threading.Lock()
+
+
+def _workers() -> int:
+    """Decoding threads: torch's intra-op thread count, so that torch.set_num_threads governs it."""
+    return torch.get_num_threads()
+
+
+def _blas_controller() -> Any:
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController  # a dependency of scikit-learn
+
+        _BLAS = ThreadpoolController()
+    return _BLAS
+
+
+def _pool(n: int) -> Any:
+    """A thread pool of at least ``n`` workers, made anew in a forked child (whose threads are gone)."""
+    if _POOL[1] < n or _POOL[2] != os.getpid():
+        from concurrent.futures import ThreadPoolExecutor
+
+        if _POOL[0] is not None and _POOL[2] == os.getpid():
+            _POOL[0].shutdown(wait=False)
+        _POOL[:] = [ThreadPoolExecutor(n, thread_name_prefix="torchbtf-dfmf"), n, os.getpid()]
+    return _POOL[0]
+
+
+def _decode_cpu(f: dict[str, Any], h: DFMFHeader, v: np.ndarray, l: np.ndarray, out: np.ndarray) -> None:
+    """``(N, C', P)`` float32 images decoded into ``out`` with numpy's BLAS, block by block.
+
+    Every product runs in numpy's OpenBLAS, held at one thread per call for the duration (for
+    the whole process: numpy's BLAS elsewhere is single-threaded meanwhile). With more than one
+    of ``torch.get_num_threads()`` the column blocks are split between worker threads that mix
+    colours in numpy too, so that no two thread pools ever spin against each other (torch's
+    OpenMP pool and OpenBLAS's, both spinning, slowed each other when mixed); alone, the calling
+    thread mixes with torch's kernels. Each block's products are mixed while still in cache.
+    """
+    model, C = h.color_model, h.num_channels
+    idx = v * h.num_lights + l
+    n = int(idx.shape[0])
+    cos = f["cos"][l] if h.cosine else None
+    linear_cos = cos is not None and model in (0, 1, 4)
+    dirs = []
+    for d in f["dirs"]:
+        a = d[idx]
+        if linear_cos:  # a linear mix commutes with the per-image 1/cos: fold it into the rows
+            a /= np.maximum(cos, 1e-6)[:, None]
+        dirs.append(a)
+    P = out.shape[2]
+    blocks = f["blocks"]
+    nb = len(blocks[0])
+    direct = model in (0, 12)  # no mix: each product lands in its output plane
+
+    # On the calling thread a linear mix runs as torch's fused a + alpha * b kernels (a third
+    # faster than numpy's); worker threads keep to numpy, whose kernels start no thread pool.
+    program = _mix_program(f["mix"]) if model in (1, 3, 4) else None
+
+    def work(ks: Any, inline: bool = False) -> None:
+        y = None if direct else np.empty((min(n, _ROWS), C, _BLOCK), np.float32)
+        for k in ks:
+            p0 = k * _BLOCK
+            w = blocks[0][k].shape[1]
+            for n0 in range(0, n, _ROWS):
+                n1 = min(n0 + _ROWS, n)
+                o = out[n0:n1, :, p0:p0 + w]
+                t = o if direct else y[:n1 - n0, :, :w]
+                for c in range(C):
+                    np.matmul(dirs[c][n0:n1], blocks[c][k], out=t[:, c])
+                if inline and program is not None:
+                    _mix_torch(torch.from_numpy(t), torch.from_numpy(o), program, f["mean"] if model == 3 else None)
+                else:
+                    _undecorrelate_np(t, o, model, f["mix"], f["mean"])
+                if cos is not None and not linear_cos:
+                    o /= np.maximum(cos[n0:n1], 1e-6)[:, None, None]
+
+    workers = max(1, min(_workers(), nb))
+    if n * P * sum(d.shape[1] for d in dirs) < _MIN_SPLIT:
+        workers = 1  # a few million multiply-adds: not worth handing out
+    with _blas_controller().limit(limits=1, user_api="blas"):
+        if workers == 1:
+            work(range(nb), inline=True)
+        else:
+            # Each worker takes the next block from a shared counter: on a loaded machine a
+            # descheduled worker leaves the blocks it has not begun to the others.
+            counter, lock = [0], threading.Lock()
+
+            def take() -> Any:
+                while True:
+                    with lock:
+                        k = counter[0]
+                        counter[0] += 1
+                    if k >= nb:
+                        return
+                    yield k
+
+            list(_pool(workers).map(lambda _: work(take()), range(workers)))
+
+
+def _mix_program(mix: np.ndarray) -> list[list[tuple[int, float]]]:
+    """Per output channel, its (input channel, coefficient) terms, zeros dropped."""
+    return [[(c, float(m)) for c, m in enumerate(row) if m != 0.0] for row in mix]
+
+
+def _mix_torch(y: torch.Tensor, out: torch.Tensor, program: list, mean: np.ndarray | None) -> None:
+    """``out[:, j] = sum_c mix[j, c] * y[:, c] (+ mean[j])`` in fused torch kernels; ``(n, C, w)`` tiles."""
+    for j, terms in enumerate(program):
+        o = out[:, j]
+        if not terms:
+            o.zero_()
+        elif terms[0][1] == 1.0 and len(terms) > 1:
+            torch.add(y[:, terms[0][0]], y[:, terms[1][0]], alpha=terms[1][1], out=o)
+            terms = terms[2:]
+        else:
+            torch.mul(y[:, terms[0][0]], terms[0][1], out=o)
+            terms = terms[1:]
+        for c, m in terms:
+            o.add_(y[:, c], alpha=m)
+        if mean is not None:
+            o.add_(float(mean[j]))
+
+
+def _undecorrelate_np(y: np.ndarray, out: np.ndarray, model: int, mix: np.ndarray, mean: np.ndarray) -> None:
+    """:func:`_undecorrelate` on a numpy tile: ``(n, C, w)`` ``y`` (overwritten) into ``out``."""
+    eps = DRR_EPS
+    if model in (9, 10, 11):
+        np.exp(y[:, 0], out=y[:, 0])
+        y[:, 0] -= eps
+        if model == 10:
+            sign = np.sign(y[:, 1:])
+            np.abs(y[:, 1:], out=y[:, 1:])
+            y[:, 1:] += math.log(eps)
+            np.exp(y[:, 1:], out=y[:, 1:])
+            y[:, 1:] *= sign
+        elif model == 11:
+            y[:, 1:] *= (y[:, 0] + eps)[:, None]
+    elif model == 12:
+        np.exp(y, out=y)
+        y -= eps
+    if model in (0, 12):
+        return  # y is out
+    np.matmul(mix, y, out=out)  # (3, 3) @ (n, 3, w): one small product per image
+    if model == 3:
+        out += mean[:, None]
 
 
 def _mix_matrix(h: DFMFHeader) -> torch.Tensor:
