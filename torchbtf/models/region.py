@@ -79,6 +79,16 @@ class StationaryRegion:
         torch's rfft half grid ``H × (W // 2 + 1)`` (Hermitian symmetry). With a layout, a
         complex determinant must also wind 0 times around 0 along every grid row and column
         (:meth:`_winding_ok`): this sees zeros that passed *between* the grid's points.
+    degree : int, optional
+        The determinant is a polynomial of this degree in ``c`` along every line
+        ``a + c·b`` of coefficient space, at every frequency (``C`` for a ``C``-plane model
+        whose symbol is affine in the coefficients). Rays are then evaluated from ``degree + 1``
+        determinants and per-frequency Horner sums (:meth:`_ray`) instead of one ``det`` call
+        per point.
+    window : callable, optional
+        ``coef (B, T) -> (B, n1, n2)``: the real coefficients of ``det`` as a trigonometric
+        polynomial (lag 0 in the middle), with ``degree``. Gives :meth:`step` a certificate
+        from the windows alone (no grid evaluation) for steps that are short against the margin.
 
     Examples
     --------
@@ -93,7 +103,8 @@ class StationaryRegion:
 
     def __init__(self, det: Callable[[torch.Tensor], torch.Tensor], tol: float,
                  det_along: Callable[[torch.Tensor], Callable[[torch.Tensor], torch.Tensor]] | None = None,
-                 grid: tuple[int, int] | None = None, layout: str | None = None):
+                 grid: tuple[int, int] | None = None, layout: str | None = None, degree: int | None = None,
+                 window: Callable[[torch.Tensor], torch.Tensor] | None = None):
         if layout not in (None, "full", "half"):
             raise ValueError(f"layout must be None, 'full' or 'half', got {layout!r}")
         if layout == "half" and grid is None:
@@ -103,11 +114,47 @@ class StationaryRegion:
         self.det_along = det_along
         self.grid = grid
         self.layout = layout
+        if degree is not None and (not isinstance(degree, int) or degree < 1):
+            raise ValueError(f"degree must be a positive int, got {degree!r}")
+        if window is not None and degree is None:
+            raise ValueError("a determinant window needs its degree")
+        self.degree = degree
+        self.window = window
+
+    def _line(self, start: torch.Tensor, step: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        """``c (B,) ↦ det(start + c · step)`` by Horner sums of the per-frequency polynomial.
+
+        Its ``degree + 1`` coefficients are interpolated from the determinants at
+        ``c = 0, 1/D, …, 1`` (one batched ``det`` call), so every further point costs a few
+        elementwise products instead of a ``det`` evaluation. Interpolation amplifies rounding
+        by at most ``‖V⁻¹‖ ≈ 30`` (D = 3): far below any tolerance.
+        """
+        D = self.degree
+        B, T = start.shape
+        s64, d64 = start.to(torch.float64), step.to(torch.float64)
+        nodes = torch.arange(D + 1, dtype=torch.float64, device=start.device) / D
+        pts = (s64[None] + nodes[:, None, None] * d64[None]).reshape((D + 1) * B, T)
+        vals = self.det(pts.to(start.dtype))
+        vals = vals.reshape(D + 1, B, *vals.shape[1:])
+        vinv = torch.linalg.inv(nodes[:, None] ** torch.arange(D + 1, dtype=torch.float64, device=start.device))
+        vinv = vinv.to(vals.dtype)
+        coefs = [torch.tensordot(vinv[k], vals, dims=1) for k in range(D + 1)]  # (B, ...) each
+        shape = (B,) + (1,) * (vals.dim() - 2)
+
+        def at(c: torch.Tensor) -> torch.Tensor:
+            c = c.to(torch.float64).view(shape).to(vals.dtype) if vals.is_complex() else c.to(vals.dtype).view(shape)
+            v = coefs[D]
+            for q in reversed(coefs[:D]):
+                v = v * c + q
+            return v
+        return at
 
     def _ray(self, coef: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
         """``c (B,) ↦ det(c · coef)``: the model's closed form in ``c`` if it has one."""
         if self.det_along is not None:
             return self.det_along(coef)
+        if self.degree is not None and self.degree <= 4:
+            return self._line(torch.zeros_like(coef), coef)
         c64 = coef.to(torch.float64)
         return lambda c: self.det((c64 * c[:, None]).to(coef.dtype))
 
@@ -173,21 +220,59 @@ class StationaryRegion:
         beside it (the winding is constant on a component of the region and 0 at ``a = 0``).
         Only loops the grid resolves (phase steps below π/2) are counted; ``strict``: an
         unresolved loop fails (e.g. a real determinant that changes sign between points).
+        A loop whose values all lie in one open half-plane through 0 winds 0 times, resolved
+        or not: only the other loops need phases (:meth:`_half_plane_loops`).
         """
         B = d.shape[0]
         if self.layout is None or not d.is_complex():
             return torch.ones(B, dtype=torch.bool, device=d.device)
         d = d.reshape(B, *d.shape[-2:])
+        if strict:
+            return self._winding_ok_exact(d, strict)
+        cols_ok, rows_ok = self._half_plane_loops(d)
+        out = cols_ok.all(-1) & rows_ok.all(-1)
+        for b in (~out).nonzero().flatten().tolist():
+            out[b] = bool(self._winding_ok_exact(d[b:b + 1], False, (~cols_ok[b]).nonzero().flatten(),
+                                                 (~rows_ok[b]).nonzero().flatten()))
+        return out
+
+    def _half_plane_loops(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Which grid loops of ``d (B, H, W')`` lie in the half-plane facing their first value.
+
+        Column loops (along dim −2) start at row 0; a full row of the half layout is row ``r``
+        of the half grid and the conjugate of row ``−r``: its values face ``d[r, 0]`` iff those
+        of row ``−r`` face ``d[−r, 0] = conj d[r, 0]``, so both half rows must pass.
+        Returns ``(B, W')`` for the columns and ``(B, H)`` for the rows.
+        """
+        def faces(ref: torch.Tensor) -> torch.Tensor:
+            return (d.real * ref.real + d.imag * ref.imag) > 0
+
+        cols = faces(d[:, :1]).all(-2)
+        rows = faces(d[:, :, :1]).all(-1)
+        if self.layout == "half":
+            H = d.shape[-2]
+            rows = rows & rows[:, (-torch.arange(H, device=d.device)) % H]
+        return cols, rows
+
+    def _winding_ok_exact(self, d: torch.Tensor, strict: bool, cols: torch.Tensor | None = None,
+                          rows_idx: torch.Tensor | None = None) -> torch.Tensor:
+        """The winding test from the phases, on the given column and row loops only (default all)."""
+        B = d.shape[0]
         H = d.shape[-2]
+        sel = d if rows_idx is None else d[:, rows_idx]
         if self.layout == "half":
             W, Wr = self.grid[1], d.shape[-1]
             neg = (-torch.arange(H, device=d.device)) % H
+            if rows_idx is not None:
+                neg = neg[rows_idx]
             idx = torch.arange(W - Wr, 0, -1, device=d.device)
-            rows = torch.cat([d, d[:, neg][:, :, idx].conj()], dim=-1)  # (B, H, W) full rows
+            rows = torch.cat([sel, d[:, neg][:, :, idx].conj()], dim=-1)  # (B, h, W) full rows
         else:
-            rows = d
+            rows = sel
 
         def winding(v: torch.Tensor, dim: int) -> torch.Tensor:
+            if v.shape[dim] == 0 or v.numel() == 0:
+                return torch.zeros(B, dtype=torch.float64, device=d.device)
             step = torch.angle(torch.roll(v, -1, dim) * v.conj())
             count = (step.sum(dim) / (2 * math.pi)).round().abs()
             # A loop whose phase jumps by π/2 or more between neighbours is not resolved by the
@@ -197,15 +282,16 @@ class StationaryRegion:
                 return torch.where(resolved, count, torch.ones_like(count)).amax(-1)
             return torch.where(resolved, count, torch.zeros_like(count)).amax(-1)
 
-        return (winding(d, -2) == 0) & (winding(rows, -1) == 0)
+        return (winding(d if cols is None else d[:, :, cols], -2) == 0) & (winding(rows, -1) == 0)
 
     def segment(self, start: torch.Tensor, end: torch.Tensor, samples: int = 2,
-                det_start: torch.Tensor | None = None) -> torch.Tensor:
+                det_start: torch.Tensor | None = None, det_end: torch.Tensor | None = None) -> torch.Tensor:
         """The margin along the segment ``start → end``, ``(B,)``: −1 where it may cross a zero.
 
         ``min |det|`` over the points ``c = 1/K, …, 1`` (``K = samples``) and the grid, or −1
         for a batch entry whose path is not valid at the region's tolerance (see
-        :meth:`_interval`: the chords between consecutive samples). ``det_start``: ``det(start)`` if already known.
+        :meth:`_interval`: the chords between consecutive samples). ``det_start``,
+        ``det_end``: ``det(start)``, ``det(end)`` if already known.
         """
         s64, step = start.to(torch.float64), (end - start).to(torch.float64)
 
@@ -217,7 +303,10 @@ class StationaryRegion:
         out = torch.full((B,), torch.inf, dtype=torch.float64, device=start.device)
         ok = torch.ones(B, dtype=torch.bool, device=start.device)
         for k in range(1, samples + 1):
-            cur = ray(torch.full((B,), k / samples, dtype=torch.float64, device=start.device))
+            if k == samples and det_end is not None:
+                cur = det_end
+            else:
+                cur = ray(torch.full((B,), k / samples, dtype=torch.float64, device=start.device))
             c0 = torch.full((B,), (k - 1) / samples, dtype=torch.float64, device=start.device)
             ok &= self._path_ok(ray, c0, torch.full_like(c0, k / samples), prev, cur, self.tol)
             if k == samples:
@@ -225,6 +314,58 @@ class StationaryRegion:
             out = torch.minimum(out, cur.abs().flatten(1).amin(1).to(torch.float64))
             prev = cur
         return torch.where(ok, out, torch.full_like(out, -1.0))
+
+    def step_bound(self, start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
+        """``max_{ω, c ∈ [0, 1]} |det(start + c (end − start)) − det(start)|`` bounded above, ``(B,)``.
+
+        With the determinant window (``window``) of degree D along the segment,
+        ``W(c) = Σ_k c^k P_k`` (interpolated from D + 1 windows); the bound is
+        ``Σ_{k ≥ 1} ‖P_k‖₁``, valid at every frequency, on the grid or between its points.
+        Infinite without a window.
+        """
+        B, T = start.shape
+        if self.window is None:
+            return torch.full((B,), math.inf, dtype=torch.float64, device=start.device)
+        D = self.degree
+        s64, d64 = start.to(torch.float64), (end - start).to(torch.float64)
+        nodes = torch.arange(D + 1, dtype=torch.float64, device=start.device) / D
+        win = self.window((s64[None] + nodes[:, None, None] * d64[None]).reshape((D + 1) * B, T))
+        win = win.to(torch.float64).reshape(D + 1, B, -1)
+        vinv = torch.linalg.inv(nodes[:, None] ** torch.arange(D + 1, dtype=torch.float64, device=start.device))
+        P = torch.tensordot(vinv, win, dims=1)  # (D + 1, B, n): the coefficients of c^k
+        # (plus the interpolation's rounding, generously)
+        return P[1:].abs().sum((0, 2)) + 1e-12 * win.abs().sum((0, 2))
+
+    def step(self, start: torch.Tensor, end: torch.Tensor, threshold: torch.Tensor,
+             det_start: torch.Tensor | None = None, margin_start: torch.Tensor | None = None, samples: int = 2
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Whether an optimiser step ``start → end`` stays in the region with ``segment ≥ threshold``.
+
+        The decision of ``segment(start, end, samples) >= threshold`` (``threshold ≥ tol``),
+        cheaper where the step is short against the margin: if ``margin(start) −``
+        :meth:`step_bound` ``≥ threshold``, every point of the segment has
+        ``|det| ≥ threshold`` at every frequency, each ``det(ω)`` moves inside a disc around
+        its start value that keeps ``threshold`` away from 0 (so every chord test passes) and
+        only the end point's winding numbers are checked; otherwise :meth:`segment` decides.
+        Returns ``(ok (B,), det(end), margin(end))``.
+        """
+        B = start.shape[0]
+        thr = torch.as_tensor(threshold, dtype=torch.float64, device=start.device).expand(B)
+        if det_start is None:
+            det_start = self.det(start)
+        if margin_start is None:
+            margin_start = det_start.abs().flatten(1).amin(1).to(torch.float64)
+        d_end = self.det(end)
+        m_end = d_end.abs().flatten(1).amin(1).to(torch.float64)
+        sure = (margin_start.to(torch.float64) - self.step_bound(start, end)) >= thr
+        ok = torch.zeros(B, dtype=torch.bool, device=start.device)
+        if bool(sure.any()):
+            ok[sure] = self._winding_ok(d_end[sure])
+        rest = ~sure
+        if bool(rest.any()):
+            seg = self.segment(start[rest], end[rest], samples, det_start=det_start[rest], det_end=d_end[rest])
+            ok[rest] = seg >= thr[rest]
+        return ok, d_end, m_end
 
     def contains(self, coef: torch.Tensor, samples: int = 16, tol: float | None = None) -> torch.Tensor:
         """Whether each coefficient vector is in the region, ``(B,)`` bool.

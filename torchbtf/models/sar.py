@@ -887,7 +887,11 @@ def sar_region(support: Support, size, tol: float = DEFAULT_TOL) -> StationaryRe
     [True, False]
     """
     size = check_size(size)
-    return StationaryRegion(lambda c: sar_det(c, support, size), tol, grid=size, layout="half")
+    C = support.planes
+    # Λ is affine in the coefficients: det Λ is a polynomial of degree C along any line.
+    window = (lambda c: _det_window(c, support)) if C <= 3 or _is_diagonal(support) else None
+    return StationaryRegion(lambda c: sar_det(c, support, size), tol, grid=size, layout="half", degree=C,
+                            window=window)
 
 
 # ---------------------------------------------------------------------------- estimation
