@@ -31,7 +31,19 @@ from collections.abc import Callable
 
 import torch
 
-__all__ = ["StationaryRegion", "check_grid"]
+__all__ = ["StationaryRegion", "check_grid", "min_abs"]
+
+
+def _abs2(d: torch.Tensor) -> torch.Tensor:
+    """``|d|²`` elementwise (for complex input several times faster than ``abs()``, a hypot)."""
+    return d.real * d.real + d.imag * d.imag if d.is_complex() else d * d
+
+
+def min_abs(d: torch.Tensor) -> torch.Tensor:
+    """``min |d|`` over all but the first dim, ``(B,)`` float64 (from ``|d|²``: no hypot per element)."""
+    if d.is_complex():
+        return _abs2(d).flatten(1).amin(1).sqrt().to(torch.float64)
+    return d.abs().flatten(1).amin(1).to(torch.float64)
 
 
 def check_grid(size: tuple[int, int] | None = None, radius: int = 1, factor: int = 2,
@@ -89,6 +101,9 @@ class StationaryRegion:
         ``coef (B, T) -> (B, n1, n2)``: the real coefficients of ``det`` as a trigonometric
         polynomial (lag 0 in the middle), with ``degree``. Gives :meth:`step` a certificate
         from the windows alone (no grid evaluation) for steps that are short against the margin.
+    evaluate : callable, optional
+        ``windows (B, n1, n2) -> (B, ...)``: such polynomials on the check grid (what ``det``
+        returns for the window of ``coef``). Gives :meth:`step` its per-frequency certificate.
 
     Examples
     --------
@@ -104,7 +119,8 @@ class StationaryRegion:
     def __init__(self, det: Callable[[torch.Tensor], torch.Tensor], tol: float,
                  det_along: Callable[[torch.Tensor], Callable[[torch.Tensor], torch.Tensor]] | None = None,
                  grid: tuple[int, int] | None = None, layout: str | None = None, degree: int | None = None,
-                 window: Callable[[torch.Tensor], torch.Tensor] | None = None):
+                 window: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                 evaluate: Callable[[torch.Tensor], torch.Tensor] | None = None):
         if layout not in (None, "full", "half"):
             raise ValueError(f"layout must be None, 'full' or 'half', got {layout!r}")
         if layout == "half" and grid is None:
@@ -120,6 +136,7 @@ class StationaryRegion:
             raise ValueError("a determinant window needs its degree")
         self.degree = degree
         self.window = window
+        self.evaluate = evaluate if window is not None else None
 
     def _line(self, start: torch.Tensor, step: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
         """``c (B,) ↦ det(start + c · step)`` by Horner sums of the per-frequency polynomial.
@@ -160,7 +177,7 @@ class StationaryRegion:
 
     def margin(self, coef: torch.Tensor) -> torch.Tensor:
         """``min_ω |det Λ(ω)|`` on the check grid, ``(B,)`` float64."""
-        return self.det(coef).abs().flatten(1).amin(1).to(torch.float64)
+        return min_abs(self.det(coef))
 
     @staticmethod
     def _interval(d0: torch.Tensor, d1: torch.Tensor, tol: float) -> torch.Tensor:
@@ -176,11 +193,19 @@ class StationaryRegion:
             dist2 = torch.where(d0 * d1 <= 0, torch.zeros_like(d1), torch.minimum(d0 * d0, d1 * d1))
             return dist2.flatten(1).amin(1) >= tol * tol
         v = d1 - d0
-        num = -(d0.real * v.real + d0.imag * v.imag)
-        den = v.real * v.real + v.imag * v.imag
-        t = (num / den.clamp_min(1e-300)).clamp(0, 1)
-        px, py = d0.real + t * v.real, d0.imag + t * v.imag
-        return (px * px + py * py).flatten(1).amin(1) >= tol * tol
+        # Screen: |d0| ≥ 2|v| and |d0| ≥ 2 tol keep the whole chord ≥ |d0| − |v| ≥ tol from 0;
+        # the projection only where that fails (near the zeros).
+        a0, vv = _abs2(d0), _abs2(v)
+        clear = (a0 >= 4 * vv) & (a0 >= 4 * tol * tol)
+        if bool(clear.all()):
+            return torch.ones(d0.shape[0], dtype=torch.bool, device=d0.device)
+        hard = ~clear
+        h0, hv = d0[hard], v[hard]
+        num = -(h0.real * hv.real + h0.imag * hv.imag)
+        t = (num / vv[hard].clamp_min(1e-300)).clamp(0, 1)
+        px, py = h0.real + t * hv.real, h0.imag + t * hv.imag
+        clear[hard] = (px * px + py * py) >= tol * tol
+        return clear.flatten(1).all(1)
 
     def _path_ok(self, ray, c0: torch.Tensor, c1: torch.Tensor, d0: torch.Tensor, d1: torch.Tensor,
                  tol: float, depth: int = 4) -> torch.Tensor:
@@ -194,7 +219,7 @@ class StationaryRegion:
         ok = self._interval(d0, d1, tol)
         if depth == 0 or bool(ok.all()):
             return ok
-        ends = (d0.abs().flatten(1).amin(1) >= tol) & (d1.abs().flatten(1).amin(1) >= tol)
+        ends = (min_abs(d0) >= tol) & (min_abs(d1) >= tol)
         need = ~ok & ends
         if not bool(need.any()):
             return ok
@@ -311,9 +336,24 @@ class StationaryRegion:
             ok &= self._path_ok(ray, c0, torch.full_like(c0, k / samples), prev, cur, self.tol)
             if k == samples:
                 ok &= self._winding_ok(cur)
-            out = torch.minimum(out, cur.abs().flatten(1).amin(1).to(torch.float64))
+            out = torch.minimum(out, min_abs(cur))
             prev = cur
         return torch.where(ok, out, torch.full_like(out, -1.0))
+
+    def _step_windows(self, start: torch.Tensor, end: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The determinant window along ``start → end`` as a polynomial in c: ``(D + 1, B, n1, n2)``.
+
+        Interpolated from the windows at ``c = 0, 1/D, …, 1``; also returns a bound on the
+        interpolation's rounding, ``(B,)``.
+        """
+        B, T = start.shape
+        D = self.degree
+        s64, d64 = start.to(torch.float64), (end - start).to(torch.float64)
+        nodes = torch.arange(D + 1, dtype=torch.float64, device=start.device) / D
+        win = self.window((s64[None] + nodes[:, None, None] * d64[None]).reshape((D + 1) * B, T))
+        win = win.to(torch.float64).reshape(D + 1, B, *win.shape[-2:])
+        vinv = torch.linalg.inv(nodes[:, None] ** torch.arange(D + 1, dtype=torch.float64, device=start.device))
+        return torch.tensordot(vinv, win, dims=1), 1e-12 * win.abs().sum((0, 2, 3))
 
     def step_bound(self, start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
         """``max_{ω, c ∈ [0, 1]} |det(start + c (end − start)) − det(start)|`` bounded above, ``(B,)``.
@@ -323,18 +363,10 @@ class StationaryRegion:
         ``Σ_{k ≥ 1} ‖P_k‖₁``, valid at every frequency, on the grid or between its points.
         Infinite without a window.
         """
-        B, T = start.shape
         if self.window is None:
-            return torch.full((B,), math.inf, dtype=torch.float64, device=start.device)
-        D = self.degree
-        s64, d64 = start.to(torch.float64), (end - start).to(torch.float64)
-        nodes = torch.arange(D + 1, dtype=torch.float64, device=start.device) / D
-        win = self.window((s64[None] + nodes[:, None, None] * d64[None]).reshape((D + 1) * B, T))
-        win = win.to(torch.float64).reshape(D + 1, B, -1)
-        vinv = torch.linalg.inv(nodes[:, None] ** torch.arange(D + 1, dtype=torch.float64, device=start.device))
-        P = torch.tensordot(vinv, win, dims=1)  # (D + 1, B, n): the coefficients of c^k
-        # (plus the interpolation's rounding, generously)
-        return P[1:].abs().sum((0, 2)) + 1e-12 * win.abs().sum((0, 2))
+            return torch.full((start.shape[0],), math.inf, dtype=torch.float64, device=start.device)
+        P, err = self._step_windows(start, end)
+        return P[1:].abs().sum((0, 2, 3)) + err
 
     def step(self, start: torch.Tensor, end: torch.Tensor, threshold: torch.Tensor,
              det_start: torch.Tensor | None = None, margin_start: torch.Tensor | None = None, samples: int = 2
@@ -342,22 +374,35 @@ class StationaryRegion:
         """Whether an optimiser step ``start → end`` stays in the region with ``segment ≥ threshold``.
 
         The decision of ``segment(start, end, samples) >= threshold`` (``threshold ≥ tol``),
-        cheaper where the step is short against the margin: if ``margin(start) −``
-        :meth:`step_bound` ``≥ threshold``, every point of the segment has
-        ``|det| ≥ threshold`` at every frequency, each ``det(ω)`` moves inside a disc around
-        its start value that keeps ``threshold`` away from 0 (so every chord test passes) and
-        only the end point's winding numbers are checked; otherwise :meth:`segment` decides.
-        Returns ``(ok (B,), det(end), margin(end))``.
+        cheaper where the step is short against the margin. With the determinant window of
+        degree D along the step, ``det_ω(c) = d_0(ω) + Σ_{k≥1} c^k q_k(ω)``: where
+        ``|d_0(ω)| − Σ_k |q_k(ω)| ≥ threshold`` at every frequency (first tried with the
+        window's ℓ1 norms, ``margin(start) −`` :meth:`step_bound`, then on the grid with
+        ``evaluate``), every point of the segment has ``|det| ≥ threshold``, each ``det(ω)``
+        moves inside a disc around its start value that keeps ``threshold`` away from 0 (so
+        every chord test passes) and only the end point's winding numbers are checked;
+        otherwise :meth:`segment` decides. Returns ``(ok (B,), det(end), margin(end))``.
         """
         B = start.shape[0]
         thr = torch.as_tensor(threshold, dtype=torch.float64, device=start.device).expand(B)
         if det_start is None:
             det_start = self.det(start)
         if margin_start is None:
-            margin_start = det_start.abs().flatten(1).amin(1).to(torch.float64)
+            margin_start = min_abs(det_start)
         d_end = self.det(end)
-        m_end = d_end.abs().flatten(1).amin(1).to(torch.float64)
-        sure = (margin_start.to(torch.float64) - self.step_bound(start, end)) >= thr
+        m_end = min_abs(d_end)
+        sure = torch.zeros(B, dtype=torch.bool, device=start.device)
+        if self.window is not None:
+            P, err = self._step_windows(start, end)
+            sure = (margin_start.to(torch.float64) - P[1:].abs().sum((0, 2, 3)) - err) >= thr
+            if self.evaluate is not None and not bool(sure.all()):
+                idx = (~sure).nonzero().flatten()
+                D = P.shape[0] - 1
+                q = self.evaluate(P[1:, idx].reshape(D * idx.numel(), *P.shape[-2:]))
+                q = q.reshape(D, idx.numel(), *q.shape[1:])
+                spread = _abs2(q).sqrt().sum(0)
+                lb = (_abs2(det_start[idx]).sqrt() - spread).flatten(1).amin(1) - err[idx]
+                sure[idx] = lb >= thr[idx]
         ok = torch.zeros(B, dtype=torch.bool, device=start.device)
         if bool(sure.any()):
             ok[sure] = self._winding_ok(d_end[sure])
@@ -379,16 +424,33 @@ class StationaryRegion:
         that has vanished again.
         """
         tol = self.tol if tol is None else float(tol)
-        d = self.det(coef)
-        if d.is_complex():
-            end = (d.abs().flatten(1).amin(1) >= tol) & self._winding_ok(d) & self.real_points_positive(d)
-            if self.layout is None:
-                end = torch.zeros_like(end)
-        else:
-            end = d.flatten(1).amin(1) >= tol
+        end = self._point_ok(self.det(coef), tol)
         if bool(end.all()):
             return end
         return end | (self.shrink(coef, tol, samples, steps=0) >= 1)
+
+    def shrink_into(self, coef: torch.Tensor, samples: int = 16, steps: int = 24, tol: float | None = None
+                    ) -> torch.Tensor:
+        """1 where :meth:`contains` accepts ``coef``, elsewhere :meth:`shrink`'s factor, ``(B,)`` float64.
+
+        The same decisions as ``contains`` then ``shrink`` on the entries outside, with the
+        ray's samples checked once (``contains`` shrinks with ``steps=0`` to test the path).
+        """
+        tol = self.tol if tol is None else float(tol)
+        end = self._point_ok(self.det(coef), tol)
+        c = torch.ones(coef.shape[0], dtype=torch.float64, device=coef.device)
+        if not bool(end.all()):
+            c[~end] = self.shrink(coef[~end], tol, samples, steps)
+        return c
+
+    def _point_ok(self, d: torch.Tensor, tol: float) -> torch.Tensor:
+        """:meth:`contains`' test of the point itself (without the path from 0), ``(B,)``."""
+        if d.is_complex():
+            end = (min_abs(d) >= tol) & self._winding_ok(d) & self.real_points_positive(d)
+            if self.layout is None:
+                end = torch.zeros_like(end)
+            return end
+        return d.flatten(1).amin(1) >= tol
 
     def shrink(self, coef: torch.Tensor, tol: float | None = None, samples: int = 16, steps: int = 24,
                accept: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:

@@ -41,7 +41,7 @@ from .base import (
     check_texture,
     shrink_to_valid,
 )
-from .region import StationaryRegion, check_grid
+from .region import StationaryRegion, check_grid, min_abs
 from .spectral import half_weights as _half_weights
 from .spectral import kl_basis, kl_forward, kl_inverse, periodic_component
 
@@ -855,6 +855,20 @@ def _det_window(coef: torch.Tensor, support: Support) -> torch.Tensor | None:
             + _polymul(m[0][2], cof((1, 0), (2, 1), (1, 1), (2, 0))))
 
 
+_DET_PHASES: dict = {}
+
+
+def _det_phases(H: int, W: int, R: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """The phases :func:`sar_det` evaluates a determinant window with, cached per size."""
+    key = (H, W, R, str(device))
+    if key not in _DET_PHASES:
+        if len(_DET_PHASES) > 32:
+            _DET_PHASES.clear()
+        _DET_PHASES[key] = (_phases(H, R, torch.complex128, device),
+                            _phases(W, R, torch.complex128, device, real_half=True))
+    return _DET_PHASES[key]
+
+
 def sar_det(coef: torch.Tensor, support: Support, size) -> torch.Tensor:
     """``det Λ_t`` on the rfft half grid of ``size``: complex128 ``(B, H, W // 2 + 1)``.
 
@@ -868,10 +882,7 @@ def sar_det(coef: torch.Tensor, support: Support, size) -> torch.Tensor:
     P = _det_window(coef, support)
     if P is None:
         return _det(sar_transfer(coef, support, (H, W)))
-    R = P.shape[-1] // 2
-    e1 = _phases(H, R, torch.complex128, coef.device)
-    e2 = _phases(W, R, torch.complex128, coef.device, real_half=True)
-    return _evaluate(P, e1, e2)
+    return _evaluate(P, *_det_phases(H, W, P.shape[-1] // 2, coef.device))
 
 
 def sar_region(support: Support, size, tol: float = DEFAULT_TOL) -> StationaryRegion:
@@ -890,8 +901,12 @@ def sar_region(support: Support, size, tol: float = DEFAULT_TOL) -> StationaryRe
     C = support.planes
     # Λ is affine in the coefficients: det Λ is a polynomial of degree C along any line.
     window = (lambda c: _det_window(c, support)) if C <= 3 or _is_diagonal(support) else None
+
+    def evaluate(P: torch.Tensor) -> torch.Tensor:
+        return _evaluate(P, *_det_phases(*size, P.shape[-1] // 2, P.device))
+
     return StationaryRegion(lambda c: sar_det(c, support, size), tol, grid=size, layout="half", degree=C,
-                            window=window)
+                            window=window, evaluate=evaluate)
 
 
 # ---------------------------------------------------------------------------- estimation
@@ -945,6 +960,7 @@ def _derivative_index(support: Support, device):
     for n, p in enumerate(ents):
         for q in ents[n:]:
             pairs[(p, q)] = len(pairs)
+    pair_pos = [(pos[p], pos[q]) for p, q in pairs]
     pidx = [[0] * T for _ in range(T)]
     for k, (ik, jk, sk) in enumerate(terms):
         for m, (il, jl, sl) in enumerate(terms):
@@ -957,6 +973,8 @@ def _derivative_index(support: Support, device):
         "R2": R2,
         "ents": torch.tensor(ents, dtype=torch.long, device=device), "npairs": len(pairs),
         "contiguous": ents == list(range(ents[0], ents[0] + len(ents))), "pos": pos,
+        "pi": torch.tensor([a for a, _ in pair_pos], dtype=torch.long, device=device),
+        "qi": torch.tensor([b for _, b in pair_pos], dtype=torch.long, device=device),
         "pidx": torch.tensor(pidx, dtype=torch.long, device=device),
         "u1": u[..., 0].to(device), "u2": u[..., 1].to(device),
         "zero": torch.tensor(zero, dtype=torch.long, device=device).reshape(-1, 2),
@@ -984,13 +1002,91 @@ def _lag_sums(A: torch.Tensor, Bm: torch.Tensor, e1: torch.Tensor, e2: torch.Ten
     return out
 
 
+_ML_PHASES: dict = {}
+
+
+def _ml_phases(H: int, W: int, R: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """``e1 (n, H)`` and the weighted ``e2 (Wr, n)`` (half-grid column weights, ``/ N``) of the lag sums, cached."""
+    key = (H, W, R, str(device))
+    if key not in _ML_PHASES:
+        if len(_ML_PHASES) > 32:
+            _ML_PHASES.clear()
+        e1 = _phases(H, R, torch.complex128, device)
+        e2 = (_phases(W, R, torch.complex128, device, real_half=True) * _half_weights(W, device)).transpose(0, 1)
+        _ML_PHASES[key] = (e1, e2.contiguous() / (H * W))
+    return _ML_PHASES[key]
+
+
+def _logdet_hessian(E: torch.Tensor, ix: dict, size: tuple[int, int], f: int = 1) -> torch.Tensor:
+    """Hessian of ``(1/N) Σ_t log|det Λ_t|`` from the entries ``E (B, nE, H, Wr)`` of ``Λ^{-1}``.
+
+    ``f > 1``: the Fourier sums on every f-th frequency of each axis (``f`` divides H and
+    W), the trapezoidal rule of the same integral on an ``(H/f) × (W/f)`` torus: for the
+    smooth periodic integrand its error falls exponentially with the grid size
+    (:func:`_adaptive_logdet_hessian` checks it).
+    """
+    H, W = size
+    if f > 1:
+        E = E[:, :, ::f, ::f]
+        H, W = H // f, W // f
+    e1, e2 = _ml_phases(H, W, ix["R2"], E.device)
+    B, P = E.shape[0], ix["npairs"]
+    Wr = E.shape[-1]
+    # All products M_p M_q (p <= q) at once, in blocks of rows (bounded memory).
+    rb = max(1, (32 << 20) // (16 * B * P * Wr))
+    F2 = None
+    for r0 in range(0, H, rb):
+        Eb = E[:, :, r0:r0 + rb]
+        part = e1[:, r0:r0 + rb] @ ((Eb[:, ix["pi"]] * Eb[:, ix["qi"]]) @ e2)
+        F2 = part if F2 is None else F2 + part
+    hess = -F2.real[:, ix["pidx"], ix["u1"], ix["u2"]]
+    if ix["zero"].numel():
+        hess[:, ix["zero"][:, 0], ix["zero"][:, 1]] = 0
+    return hess
+
+
+HESS_CHECK = 1e-6  # a subgrid log-det Hessian is used where it agrees with the next coarser one to this
+
+
+def _adaptive_logdet_hessian(E: torch.Tensor, ix: dict, size: tuple[int, int], f: int) -> tuple[torch.Tensor, int]:
+    """The log-det Hessian on the coarsest subgrid (factor ``≤ f``) that its own check accepts.
+
+    A subgrid sum is accepted where it agrees with the sum on a grid half as fine to
+    ``HESS_CHECK`` relative (max-norm): the trapezoidal error of an analytic periodic
+    integrand falls like ``exp(−N d)``, so the finer one is then accurate to about
+    ``HESS_CHECK²``. Near the stationary boundary (``det Λ`` close to 0 somewhere, a sharp
+    integrand) this ends on the full grid, the exact Hessian. Returns the Hessian and its factor.
+    """
+    coarse = None
+    while f > 1:
+        fine = _logdet_hessian(E, ix, size, f)
+        if coarse is None:
+            coarse = _logdet_hessian(E, ix, size, 2 * f)
+        scale = fine.abs().flatten(1).amax(1).clamp_min(1e-300)
+        if bool(((fine - coarse).abs().flatten(1).amax(1) <= HESS_CHECK * scale).all()):
+            return fine, f
+        coarse, f = fine, f // 2
+    return _logdet_hessian(E, ix, size, 1), 1
+
+
+def _hessian_factor(size: tuple[int, int], min_n: int = 16) -> int:
+    """Largest power of 2, ``f``, with ``2f`` dividing both sides and ``size / 2f ≥ min_n``."""
+    f = 1
+    while all(n % (4 * f) == 0 and n // (4 * f) >= min_n for n in size):
+        f *= 2
+    return f
+
+
 def _loglik_derivatives(coef: torch.Tensor, support: Support, size: tuple[int, int], eqs, slices,
-                        hessian: bool = True):
+                        hessian: bool | int = True):
     """Per-pixel profile log-likelihood ``ℓ``, σ̂, the analytic gradient and Hessian of ``ℓ``.
 
     The log-determinant part is a few Fourier sums on the data grid (:func:`_derivative_index`),
     evaluated at the lags of the support only (two small matmuls per entry product, in blocks
     of rows); the σ̂ part is ``−½ Σ_i log σ̂_i`` of the quadratic forms ``σ̂_i(a)``.
+    ``hessian``: True (exact), False (none), or an int ``f > 1``: the log-det part from the
+    coarsest subgrid of factor ``≤ f`` that passes its check (:func:`_adaptive_logdet_hessian`;
+    then a 5th value, the factor used, is returned).
 
     Shape:
         coef ``(B, T)`` → ``(B,)``, ``(B, C)``, ``(B, T)``, ``(B, T, T)`` (None without ``hessian``).
@@ -1004,37 +1100,32 @@ def _loglik_derivatives(coef: torch.Tensor, support: Support, size: tuple[int, i
     M, det = _inverse(lam)
     w = _half_weights(W, dev)
     s2 = _residual_variance(coef, eqs, slices)
-    ll = ((det.abs().log() * w).sum((-2, -1)) / N - 0.5 * s2.clamp_min(1e-300).log().sum(-1)
+    logdet = 0.5 * (det.real * det.real + det.imag * det.imag).log()  # (no hypot per frequency)
+    ll = ((logdet * w).sum((-2, -1)) / N - 0.5 * s2.clamp_min(1e-300).log().sum(-1)
           - 0.5 * C * (1 + math.log(2 * math.pi)))
     ix = _derivative_index(support, dev)
     ents = ix["ents"].tolist()
-    R2 = ix["R2"]
-    e1 = _phases(H, R2, torch.complex128, dev)  # (n, H)
-    e2 = (_phases(W, R2, torch.complex128, dev, real_half=True) * w).transpose(0, 1).contiguous() / N  # (Wr, n)
+    e1, e2 = _ml_phases(H, W, ix["R2"], dev)
     Mf = M.reshape(B, C * C, H, -1)
     F1 = (e1 @ (Mf @ e2)).real  # (B, C², n, n): (1/N) Σ_t Re[e^{iω·u} M]
     g = -F1[:, ix["gent"], ix["g1"], ix["g2"]]
-    hess = None
-    if hessian:
+    hess, used = None, 1
+    if hessian is not False:
         E = Mf[:, ents[0]:ents[0] + len(ents)] if ix["contiguous"] else Mf[:, ix["ents"]]
-        nE, P, n = E.shape[1], ix["npairs"], e1.shape[0]
-        F2 = torch.empty(B, P, n, n, dtype=torch.complex128, device=dev)
-        k0 = 0
-        for p in range(nE):  # the products M_p M_q, q >= p: one broadcast multiply per p
-            F2[:, k0:k0 + nE - p] = _lag_sums(E[:, p:p + 1], E[:, p:], e1, e2)
-            k0 += nE - p
-        F2 = F2.real
-        hess = -F2[:, ix["pidx"], ix["u1"], ix["u2"]]
-        if ix["zero"].numel():
-            hess[:, ix["zero"][:, 0], ix["zero"][:, 1]] = 0
+        if hessian is True or int(hessian) <= 1:
+            hess = _logdet_hessian(E, ix, (H, W))
+        else:
+            hess, used = _adaptive_logdet_hessian(E, ix, (H, W), int(hessian))
     g = g.clone()
     for i, ((G, h, _), sl) in enumerate(zip(eqs, slices)):
         a = coef[:, sl]
         r = (G @ a.unsqueeze(-1)).squeeze(-1) - h  # ½ ∇σ̂_i
         s = s2[:, i, None]
         g[:, sl] -= r / s
-        if hessian:
+        if hess is not None:
             hess[:, sl, sl] += -G / s[..., None] + 2 * r[:, :, None] * r[:, None, :] / (s[..., None] ** 2)
+    if hessian is not True and hessian is not False:
+        return ll, s2, g, hess, used
     return ll, s2, g, hess
 
 
@@ -1055,19 +1146,76 @@ def _newton_direction(g: torch.Tensor, hess: torch.Tensor) -> torch.Tensor:
     return (V @ ((V.transpose(1, 2) @ g.unsqueeze(-1)).squeeze(-1) / lam).unsqueeze(-1)).squeeze(-1)
 
 
+def _trial_loglik(coef: torch.Tensor, support: Support, size: tuple[int, int], eqs, slices) -> torch.Tensor:
+    """Per-pixel profile log-likelihood ``(B,)`` (no σ̂, no derivatives): what a line search needs.
+
+    ``det Λ`` on the data grid from its window (:func:`_det_window`: two small matmuls, no
+    3×3 closed form over the grid) where the support has one.
+    """
+    P = _det_window(coef, support)
+    if P is None:
+        return _loglik_terms(coef, support, size, eqs, slices)[0]
+    H, W = size
+    e1, e2 = _det_phases(H, W, P.shape[-1] // 2, coef.device)
+    det = _evaluate(P, e1, e2)
+    logdet = 0.5 * ((det.real ** 2 + det.imag ** 2).log() * _half_weights(W, coef.device)).sum((-2, -1))
+    s2 = _residual_variance(coef, eqs, slices)
+    return (logdet / (H * W) - 0.5 * s2.clamp_min(1e-300).log().sum(-1)
+            - 0.5 * support.planes * (1 + math.log(2 * math.pi)))
+
+
+def _ray_start(coef: torch.Tensor, c_max: torch.Tensor, support: Support, size: tuple[int, int], eqs, slices,
+               points: int = 12, rounds: int = 2) -> torch.Tensor:
+    """The factor ``c ∈ (0, c_max]`` that maximises ℓ(c · coef), per image, on nested grids of ``points``.
+
+    Along the ray ``σ̂_i(c)`` is a quadratic in c and ``det Λ`` a batch of window evaluations:
+    a few milliseconds, and a start that takes Newton fewer steps than the shrunk LS fit
+    (measured in the issue-12 notes: 16 → 12 on the benchmark's full-1 field, 23 → 16 on wood).
+    """
+    B, T = coef.shape
+    lo = torch.zeros_like(c_max)
+    hi = c_max.clone()
+    best = c_max.clone()
+    frac = torch.arange(1, points + 1, dtype=torch.float64, device=coef.device) / points
+    for _ in range(rounds):
+        cs = lo[:, None] + (hi - lo)[:, None] * frac[None]  # (B, K)
+        pts = (cs[:, :, None] * coef[:, None, :]).reshape(B * points, T)
+        rep = [(G.repeat_interleave(points, 0), h.repeat_interleave(points, 0), c0.repeat_interleave(points, 0))
+               for G, h, c0 in eqs]
+        ll = _trial_loglik(pts, support, size, rep, slices).reshape(B, points)
+        ll = torch.where(torch.isfinite(ll), ll, torch.full_like(ll, -math.inf))
+        k = ll.argmax(1)
+        best = cs.gather(1, k[:, None]).squeeze(1)
+        step = (hi - lo) / points
+        lo, hi = (best - step).clamp_min(0), torch.minimum(best + step, c_max)
+    return best
+
+
 def _ml_newton(coef: torch.Tensor, support: Support, size, eqs, slices, region: StationaryRegion,
                max_iter: int, gtol: float = 1e-10):
     """Newton ascent of the profile likelihood that never leaves the stationary region.
 
     Each step is backtracked (halved) until it increases ℓ (Armijo) and the segment from the
     current iterate to the trial point stays in ``region`` (so every iterate is in the
-    component of the start). Stops at ``max |g| < gtol``, after ``max_iter`` steps, or when
-    no step can increase ℓ any more (at the rounding level of ℓ, or at the region's edge).
+    component of the start; :meth:`~torchbtf.models.region.StationaryRegion.step`, which
+    certifies short steps from the margin alone). Stops at ``max |g| < gtol``, after
+    ``max_iter`` steps, or when no step can increase ℓ any more (at the rounding level of ℓ,
+    or at the region's edge). The log-det part of the Hessian comes from the coarsest
+    subgrid of the data's frequencies whose own check accepts it
+    (:func:`_adaptive_logdet_hessian`; the full grid near the boundary); the gradient and
+    the likelihood are always exact.
     """
     a = coef.clone()
-    ll, s2, g, hess = _loglik_derivatives(a, support, size, eqs, slices)
+    fh = _hessian_factor(size)
+
+    def derivatives(a, fh):
+        if fh > 1:
+            return _loglik_derivatives(a, support, size, eqs, slices, hessian=fh)
+        return (*_loglik_derivatives(a, support, size, eqs, slices), 1)
+
+    ll, s2, g, hess, fh = derivatives(a, fh)
     det_a = region.det(a)
-    margin_a = det_a.abs().flatten(1).amin(1)
+    margin_a = min_abs(det_a)
     B = a.shape[0]
     stalled = torch.zeros(B, dtype=torch.bool, device=a.device)
     slow = torch.zeros(B, dtype=torch.long, device=a.device)
@@ -1083,18 +1231,21 @@ def _ml_newton(coef: torch.Tensor, support: Support, size, eqs, slices, region: 
         t = torch.ones(B, dtype=torch.float64, device=a.device)
         done = ~active
         new, ll_new = a.clone(), ll.clone()
+        det_new, margin_new = det_a.clone(), margin_a.clone()
+        # Fraction to the boundary: one step may bring the margin down 10×, not to 0, so
+        # the likelihood's own barrier (on the data grid) can turn the iterate away.
+        thr = torch.clamp(0.1 * margin_a, min=region.tol)
         for _ in range(30):
             trial = a + t[:, None] * d
-            ll_t, _ = _loglik_terms(trial, support, size, eqs, slices)
-            seg = region.segment(a, trial, samples=2, det_start=det_a)
-            # Fraction to the boundary: one step may bring the margin down 10×, not to 0, so
-            # the likelihood's own barrier (on the data grid) can turn the iterate away.
-            ok = (torch.isfinite(ll_t) & (seg >= torch.clamp(0.1 * margin_a, min=region.tol))
-                  & (ll_t >= ll + 1e-4 * t * slope - slack * (ll.abs() + 1)))
-            take = ok & ~done
-            new = torch.where(take[:, None], trial, new)
-            ll_new = torch.where(take, ll_t, ll_new)
-            done |= take
+            ll_t = _trial_loglik(trial, support, size, eqs, slices)
+            cand = torch.isfinite(ll_t) & (ll_t >= ll + 1e-4 * t * slope - slack * (ll.abs() + 1)) & ~done
+            if bool(cand.any()):  # the region check only where the likelihood accepts
+                ok, det_t, m_t = region.step(a[cand], trial[cand], thr[cand], det_start=det_a[cand],
+                                             margin_start=margin_a[cand])
+                idx = cand.nonzero().flatten()[ok]
+                new[idx], ll_new[idx] = trial[idx], ll_t[idx]
+                det_new[idx], margin_new[idx] = det_t[ok], m_t[ok]
+                done[idx] = True
             if bool(done.all()):
                 break
             t = torch.where(done, t, 0.5 * t)
@@ -1106,11 +1257,10 @@ def _ml_newton(coef: torch.Tensor, support: Support, size, eqs, slices, region: 
         if not moved.any():
             break
         a = torch.where(moved[:, None], new, a)
-        ll2, s22, g2, hess2 = _loglik_derivatives(a, support, size, eqs, slices)
+        ll2, s22, g2, hess2, fh = derivatives(a, fh)
         ll, s2 = torch.where(moved, ll2, ll), torch.where(moved[:, None], s22, s2)
         g, hess = torch.where(moved[:, None], g2, g), torch.where(moved[:, None, None], hess2, hess)
-        det_a = region.det(a)
-        margin_a = det_a.abs().flatten(1).amin(1)
+        det_a, margin_a = det_new, margin_new
     return a, ll, s2, g, hess, it
 
 
@@ -1163,11 +1313,19 @@ def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int
         raise ValueError(f"method must be 'ls' or 'ml', got {method!r}")
     grid = check_grid((H, W), support.radius)
     region = sar_region(support, grid, tol)
-    inside = region.contains(coef, samples=8)
-    c = torch.ones_like(inside, dtype=torch.float64)
-    if not bool(inside.all()):  # the start needs a margin, not precision
-        c[~inside] = region.shrink(coef[~inside], samples=8, steps=8)
-    start = torch.where((c < 1)[:, None], coef * (0.9 * c)[:, None], coef)
+    # The start needs a margin, not precision: shrunk on a grid of half the data's size, then
+    # the best point of the ray 0 → 0.9 · c · LS, then checked on the fine grid.
+    coarse = check_grid((H, W), support.radius, factor=0.5)
+    c = (sar_region(support, coarse, tol) if coarse != grid else region).shrink_into(coef, samples=8, steps=8)
+    c_max = torch.where(c < 1, 0.9 * c, torch.ones_like(c))
+    if _det_window(coef[:1], support) is not None:
+        c_max = _ray_start(coef, c_max, support, (H, W), eqs, slices)
+    if coarse != grid or bool((c_max < 1).any()):
+        bad = ~region.contains(coef * c_max[:, None], samples=8)
+        if bool(bad.any()):  # (a zero the coarse grid missed): the fine grid's own shrink
+            cf = region.shrink_into(coef[bad], samples=8, steps=8)
+            c_max[bad] = torch.where(cf < 1, 0.9 * cf, torch.ones_like(cf))
+    start = coef * c_max[:, None]
     a, ll, s2, g, hess, n_iter = _ml_newton(start, support, (H, W), eqs, slices, region, max_iter)
     gnorm = g.abs().amax(1)
     ok = torch.isfinite(ll) & (gnorm < ML_GTOL)
@@ -1182,7 +1340,7 @@ def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int
                      "margin": [float(m) for m in margin], "check_grid": list(grid),
                      # strict local maximum: negative definite Hessian (not a saddle of a mirror symmetry)
                      "local_max": [bool(v) for v in (torch.linalg.eigvalsh(hess).amax(1) < 0)],
-                     "start_shrink": [float(v) for v in torch.where(c < 1, 0.9 * c, torch.ones_like(c))]})
+                     "start_shrink": [float(v) for v in c_max]})
     return out
 
 
