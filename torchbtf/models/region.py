@@ -159,10 +159,12 @@ class StationaryRegion:
         shape = (B,) + (1,) * (vals.dim() - 2)
 
         def at(c: torch.Tensor) -> torch.Tensor:
-            c = c.to(torch.float64).view(shape).to(vals.dtype) if vals.is_complex() else c.to(vals.dtype).view(shape)
-            v = coefs[D]
-            for q in reversed(coefs[:D]):
-                v = v * c + q
+            c = c.to(torch.float64).view(shape).to(vals.dtype)
+            v = coefs[D] * c  # (in place from here: several times faster for complex grids)
+            v += coefs[D - 1]
+            for q in reversed(coefs[:D - 1]):
+                v *= c
+                v += q
             return v
         return at
 
@@ -193,10 +195,11 @@ class StationaryRegion:
             dist2 = torch.where(d0 * d1 <= 0, torch.zeros_like(d1), torch.minimum(d0 * d0, d1 * d1))
             return dist2.flatten(1).amin(1) >= tol * tol
         v = d1 - d0
-        # Screen: |d0| ≥ 2|v| and |d0| ≥ 2 tol keep the whole chord ≥ |d0| − |v| ≥ tol from 0;
-        # the projection only where that fails (near the zeros).
-        a0, vv = _abs2(d0), _abs2(v)
-        clear = (a0 >= 4 * vv) & (a0 >= 4 * tol * tol)
+        # Screens: the chord keeps ≥ |d0| − |v| from 0, and, where d0 and d1 are at most 90°
+        # apart, ≥ min(|d0|, |d1|)/√2; the projection only where both fail (near the zeros).
+        a0, a1, vv = _abs2(d0), _abs2(d1), _abs2(v)
+        dot = d0.real * d1.real + d0.imag * d1.imag
+        clear = ((a0 >= 4 * vv) & (a0 >= 4 * tol * tol)) | ((dot >= 0) & (torch.minimum(a0, a1) >= 2 * tol * tol))
         if bool(clear.all()):
             return torch.ones(d0.shape[0], dtype=torch.bool, device=d0.device)
         hard = ~clear

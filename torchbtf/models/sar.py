@@ -1164,33 +1164,6 @@ def _trial_loglik(coef: torch.Tensor, support: Support, size: tuple[int, int], e
             - 0.5 * support.planes * (1 + math.log(2 * math.pi)))
 
 
-def _ray_start(coef: torch.Tensor, c_max: torch.Tensor, support: Support, size: tuple[int, int], eqs, slices,
-               points: int = 12, rounds: int = 2) -> torch.Tensor:
-    """The factor ``c ∈ (0, c_max]`` that maximises ℓ(c · coef), per image, on nested grids of ``points``.
-
-    Along the ray ``σ̂_i(c)`` is a quadratic in c and ``det Λ`` a batch of window evaluations:
-    a few milliseconds, and a start that takes Newton fewer steps than the shrunk LS fit
-    (measured in the issue-12 notes: 16 → 12 on the benchmark's full-1 field, 23 → 16 on wood).
-    """
-    B, T = coef.shape
-    lo = torch.zeros_like(c_max)
-    hi = c_max.clone()
-    best = c_max.clone()
-    frac = torch.arange(1, points + 1, dtype=torch.float64, device=coef.device) / points
-    for _ in range(rounds):
-        cs = lo[:, None] + (hi - lo)[:, None] * frac[None]  # (B, K)
-        pts = (cs[:, :, None] * coef[:, None, :]).reshape(B * points, T)
-        rep = [(G.repeat_interleave(points, 0), h.repeat_interleave(points, 0), c0.repeat_interleave(points, 0))
-               for G, h, c0 in eqs]
-        ll = _trial_loglik(pts, support, size, rep, slices).reshape(B, points)
-        ll = torch.where(torch.isfinite(ll), ll, torch.full_like(ll, -math.inf))
-        k = ll.argmax(1)
-        best = cs.gather(1, k[:, None]).squeeze(1)
-        step = (hi - lo) / points
-        lo, hi = (best - step).clamp_min(0), torch.minimum(best + step, c_max)
-    return best
-
-
 def _ml_newton(coef: torch.Tensor, support: Support, size, eqs, slices, region: StationaryRegion,
                max_iter: int, gtol: float = 1e-10):
     """Newton ascent of the profile likelihood that never leaves the stationary region.
@@ -1318,9 +1291,7 @@ def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int
     coarse = check_grid((H, W), support.radius, factor=0.5)
     c = (sar_region(support, coarse, tol) if coarse != grid else region).shrink_into(coef, samples=8, steps=8)
     c_max = torch.where(c < 1, 0.9 * c, torch.ones_like(c))
-    if _det_window(coef[:1], support) is not None:
-        c_max = _ray_start(coef, c_max, support, (H, W), eqs, slices)
-    if coarse != grid or bool((c_max < 1).any()):
+    if coarse != grid:
         bad = ~region.contains(coef * c_max[:, None], samples=8)
         if bool(bad.any()):  # (a zero the coarse grid missed): the fine grid's own shrink
             cf = region.shrink_into(coef[bad], samples=8, steps=8)
