@@ -1045,7 +1045,7 @@ def _logdet_hessian(E: torch.Tensor, ix: dict, size: tuple[int, int], f: int = 1
     return hess
 
 
-HESS_CHECK = 1e-6  # a subgrid log-det Hessian is used where it agrees with the next coarser one to this
+HESS_CHECK = 1e-5  # a subgrid log-det Hessian is used where it agrees with the next coarser one to this
 
 
 def _adaptive_logdet_hessian(E: torch.Tensor, ix: dict, size: tuple[int, int], f: int) -> tuple[torch.Tensor, int]:
