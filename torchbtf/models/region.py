@@ -347,7 +347,7 @@ class StationaryRegion:
         """The determinant window along ``start → end`` as a polynomial in c: ``(D + 1, B, n1, n2)``.
 
         Interpolated from the windows at ``c = 0, 1/D, …, 1``; also returns a bound on the
-        interpolation's rounding, ``(B,)``.
+        interpolation's rounding, ``(B,)``, and the window at ``end``.
         """
         B, T = start.shape
         D = self.degree
@@ -356,7 +356,7 @@ class StationaryRegion:
         win = self.window((s64[None] + nodes[:, None, None] * d64[None]).reshape((D + 1) * B, T))
         win = win.to(torch.float64).reshape(D + 1, B, *win.shape[-2:])
         vinv = torch.linalg.inv(nodes[:, None] ** torch.arange(D + 1, dtype=torch.float64, device=start.device))
-        return torch.tensordot(vinv, win, dims=1), 1e-12 * win.abs().sum((0, 2, 3))
+        return torch.tensordot(vinv, win, dims=1), 1e-12 * win.abs().sum((0, 2, 3)), win[D]
 
     def step_bound(self, start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
         """``max_{ω, c ∈ [0, 1]} |det(start + c (end − start)) − det(start)|`` bounded above, ``(B,)``.
@@ -368,7 +368,7 @@ class StationaryRegion:
         """
         if self.window is None:
             return torch.full((start.shape[0],), math.inf, dtype=torch.float64, device=start.device)
-        P, err = self._step_windows(start, end)
+        P, err, _ = self._step_windows(start, end)
         return P[1:].abs().sum((0, 2, 3)) + err
 
     def step(self, start: torch.Tensor, end: torch.Tensor, threshold: torch.Tensor,
@@ -392,20 +392,21 @@ class StationaryRegion:
             det_start = self.det(start)
         if margin_start is None:
             margin_start = min_abs(det_start)
-        d_end = self.det(end)
-        m_end = min_abs(d_end)
         sure = torch.zeros(B, dtype=torch.bool, device=start.device)
         if self.window is not None:
-            P, err = self._step_windows(start, end)
+            P, err, w_end = self._step_windows(start, end)
             sure = (margin_start.to(torch.float64) - P[1:].abs().sum((0, 2, 3)) - err) >= thr
-            if self.evaluate is not None and not bool(sure.all()):
-                idx = (~sure).nonzero().flatten()
-                D = P.shape[0] - 1
-                q = self.evaluate(P[1:, idx].reshape(D * idx.numel(), *P.shape[-2:]))
-                q = q.reshape(D, idx.numel(), *q.shape[1:])
-                spread = _abs2(q).sqrt().sum(0)
-                lb = (_abs2(det_start[idx]).sqrt() - spread).flatten(1).amin(1) - err[idx]
-                sure[idx] = lb >= thr[idx]
+        # det(end) from the window already at hand where the region can evaluate windows
+        d_end = self.det(end) if self.evaluate is None else self.evaluate(w_end)
+        m_end = min_abs(d_end)
+        if self.evaluate is not None and not bool(sure.all()):
+            idx = (~sure).nonzero().flatten()
+            D = P.shape[0] - 1
+            q = self.evaluate(P[1:, idx].reshape(D * idx.numel(), *P.shape[-2:]))
+            q = q.reshape(D, idx.numel(), *q.shape[1:])
+            spread = _abs2(q).sqrt().sum(0)
+            lb = (_abs2(det_start[idx]).sqrt() - spread).flatten(1).amin(1) - err[idx]
+            sure[idx] = lb >= thr[idx]
         ok = torch.zeros(B, dtype=torch.bool, device=start.device)
         if bool(sure.any()):
             ok[sure] = self._winding_ok(d_end[sure])
