@@ -78,3 +78,72 @@ def test_shrink_respects_an_extra_condition():
     c = region.shrink(a, accept=lambda c: c * a[:, 0] <= 0.3)
     assert torch.allclose(c, torch.tensor([0.75, 0.3 / 0.45], dtype=torch.float64), atol=1e-6)
     assert bool((c * a[:, 0] <= 0.3).all())
+
+
+def _full1_region(n=64):
+    sup = Support.hierarchical(1, planes=3, kind="full")
+    return sup, sar_region(sup, (n, n))
+
+
+def test_fast_winding_agrees_with_the_phases():
+    # Loops in one half-plane skip the phases; the answer must be the phase count's.
+    _, region = _full1_region()
+    g = torch.Generator().manual_seed(0)
+    coef = 0.35 * torch.randn(24, 39, generator=g, dtype=torch.float64)
+    d = region.det(coef)
+    fast = region._winding_ok(d)
+    exact = region._winding_ok_exact(d.reshape(24, *d.shape[-2:]), False)
+    assert torch.equal(fast, exact) and not bool(fast.all()) and bool(fast.any())
+
+
+def test_screened_chord_test_equals_the_projection():
+    g = torch.Generator().manual_seed(1)
+    d0 = torch.randn(8, 32, 17, generator=g, dtype=torch.complex128)
+    d1 = d0 + torch.linspace(0.05, 3, 8, dtype=torch.float64)[:, None, None] * torch.randn(
+        8, 32, 17, generator=g, dtype=torch.complex128)
+    for tol in (1e-3, 0.05):
+        v = d1 - d0
+        t = (-(d0.conj() * v).real / (v.abs() ** 2)).clamp(0, 1)
+        want = (d0 + t * v).abs().flatten(1).amin(1) >= tol
+        assert torch.equal(StationaryRegion._interval(d0, d1, tol), want)
+
+
+def test_horner_line_matches_the_determinant():
+    sup, region = _full1_region()
+    g = torch.Generator().manual_seed(2)
+    a, b = 0.1 * torch.randn(2, 1, 39, generator=g, dtype=torch.float64)
+    line = region._line(a, b - a)
+    for c in (0.0, 0.3, 1.0):
+        want = sar_det(a + c * (b - a), sup, (64, 64))
+        assert torch.allclose(line(torch.tensor([c], dtype=torch.float64)), want, atol=1e-12, rtol=0)
+
+
+def test_step_decides_as_the_segment_check_and_certifies_short_steps():
+    _, region = _full1_region()
+    g = torch.Generator().manual_seed(3)
+    start = 0.05 * torch.randn(16, 39, generator=g, dtype=torch.float64)
+    ends = start + torch.logspace(-4, 0.5, 16, dtype=torch.float64)[:, None] * torch.randn(
+        16, 39, generator=g, dtype=torch.float64)
+    d0 = region.det(start)
+    m0 = region.margin(start)
+    thr = torch.clamp(0.1 * m0, min=region.tol)
+    ok, d_end, m_end = region.step(start, ends, thr, det_start=d0)
+    assert torch.equal(ok, region.segment(start, ends, samples=2, det_start=d0) >= thr)
+    assert not bool(ok.all()) and bool(ok[:8].all())  # long steps fail, short ones pass
+    assert torch.allclose(d_end, region.det(ends), atol=1e-12, rtol=0)
+    assert torch.allclose(m_end, region.margin(ends), atol=1e-12, rtol=0)
+    # the certificate: a bound on how far det moves along the step, at every frequency
+    bound = region.step_bound(start, ends)
+    for c in (0.5, 1.0):
+        moved = (region.det(start + c * (ends - start)) - d0).abs().flatten(1).amax(1)
+        assert bool((moved <= bound).all())
+
+
+def test_shrink_into_equals_contains_then_shrink():
+    _, region = _full1_region()
+    g = torch.Generator().manual_seed(4)
+    coef = 0.3 * torch.randn(6, 39, generator=g, dtype=torch.float64)
+    inside = region.contains(coef, samples=8)
+    c = region.shrink_into(coef, samples=8, steps=8)
+    assert torch.equal(c >= 1, inside) and bool((~inside).any())
+    assert torch.equal(c[~inside], region.shrink(coef[~inside], samples=8, steps=8))

@@ -464,3 +464,23 @@ def test_standard_errors_are_infinite_where_the_information_is_singular():
     assert bool((se > 0).all())
     if float(lam.min()) <= 0:
         assert bool(torch.isinf(se).all()) and ml.info["local_max"] == [False]
+
+
+def test_ml_subgrid_hessian_is_checked_and_the_full_grid_near_the_boundary():
+    # The Newton iteration sums the log-det Hessian on a frequency subgrid only where it agrees
+    # with the next coarser one; the result is then the full grid's to far below that check.
+    from torchbtf.models.sar import (
+        _loglik_derivatives,
+        _normal_equations,
+        _plane_slices,
+    )
+    sup = Support.hierarchical(1, planes=3, kind="full")
+    x = torch.randn(1, 3, 128, 128, generator=torch.Generator().manual_seed(6), dtype=torch.float64)
+    eqs, sl = _normal_equations(x, sup), _plane_slices(sup)
+    benign = torch.zeros(1, sup.num_terms, dtype=torch.float64)
+    benign[0, [k for k, (i, j, s) in enumerate(sup.terms) if i == j]] = 0.1
+    for coef, coarse in ((benign, True), (benign * 2.49, False)):  # Σ a → 0.996: det Λ(0) = 0.004
+        exact = _loglik_derivatives(coef, sup, (128, 128), eqs, sl)[3]
+        *_, hess, f = _loglik_derivatives(coef, sup, (128, 128), eqs, sl, hessian=4)
+        assert (f > 1) == coarse
+        assert float((hess - exact).abs().max() / exact.abs().max()) < 1e-9

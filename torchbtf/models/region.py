@@ -194,18 +194,34 @@ class StationaryRegion:
         if not d0.is_complex():
             dist2 = torch.where(d0 * d1 <= 0, torch.zeros_like(d1), torch.minimum(d0 * d0, d1 * d1))
             return dist2.flatten(1).amin(1) >= tol * tol
-        v = d1 - d0
-        # Screens: the chord keeps ≥ |d0| − |v| from 0, and, where d0 and d1 are at most 90°
-        # apart, ≥ min(|d0|, |d1|)/√2; the projection only where both fail (near the zeros).
-        a0, a1, vv = _abs2(d0), _abs2(d1), _abs2(v)
-        dot = d0.real * d1.real + d0.imag * d1.imag
-        clear = ((a0 >= 4 * vv) & (a0 >= 4 * tol * tol)) | ((dot >= 0) & (torch.minimum(a0, a1) >= 2 * tol * tol))
+        # Screens: the chord keeps ≥ |d0| − |v| from 0 (v = d1 − d0), and, where d0 and d1 are
+        # at most 90° apart, ≥ min(|d0|, |d1|)/√2; the projection only where both fail (near
+        # the zeros). On contiguous real and imaginary parts, in place: a few passes.
+        x0, y0, x1, y1 = d0.real.contiguous(), d0.imag.contiguous(), d1.real.contiguous(), d1.imag.contiguous()
+        a0 = x0 * x0
+        a0.addcmul_(y0, y0)
+        a1 = x1 * x1
+        a1.addcmul_(y1, y1)
+        dot = x0 * x1
+        dot.addcmul_(y0, y1)
+        vv = a0 + a1
+        vv.add_(dot, alpha=-2)  # |d1 − d0|²
+        clear = (a0 >= 4 * vv) & (a0 >= 4 * tol * tol)
+        clear |= (dot >= 0) & (torch.minimum(a0, a1) >= 2 * tol * tol)
+        if bool(clear.all()):
+            return torch.ones(d0.shape[0], dtype=torch.bool, device=d0.device)
+        # The projection from these sums (|d0 + t v|² = a0 − 2t·num + t²|v|²), trusted where it
+        # is clear of tol² by more than its cancellation error; the rest exactly, point by point.
+        num = a0 - dot
+        t = (num / vv.clamp_min(1e-300)).clamp_(0, 1)
+        dist2 = a0 - t * (2 * num - t * vv)
+        clear |= dist2 >= 4 * tol * tol + 1e-13 * (a0 + a1)
         if bool(clear.all()):
             return torch.ones(d0.shape[0], dtype=torch.bool, device=d0.device)
         hard = ~clear
-        h0, hv = d0[hard], v[hard]
+        h0, hv = d0[hard], d1[hard] - d0[hard]
         num = -(h0.real * hv.real + h0.imag * hv.imag)
-        t = (num / vv[hard].clamp_min(1e-300)).clamp(0, 1)
+        t = (num / (hv.real * hv.real + hv.imag * hv.imag).clamp_min(1e-300)).clamp(0, 1)
         px, py = h0.real + t * hv.real, h0.imag + t * hv.imag
         clear[hard] = (px * px + py * py) >= tol * tol
         return clear.flatten(1).all(1)
@@ -404,8 +420,11 @@ class StationaryRegion:
             D = P.shape[0] - 1
             q = self.evaluate(P[1:, idx].reshape(D * idx.numel(), *P.shape[-2:]))
             q = q.reshape(D, idx.numel(), *q.shape[1:])
-            spread = _abs2(q).sqrt().sum(0)
-            lb = (_abs2(det_start[idx]).sqrt() - spread).flatten(1).amin(1) - err[idx]
+            room = _abs2(det_start[idx])  # |d_0| − Σ_k |q_k|, in place
+            room.sqrt_()
+            for k in range(D):
+                room -= _abs2(q[k]).sqrt_()
+            lb = room.flatten(1).amin(1) - err[idx]
             sure[idx] = lb >= thr[idx]
         ok = torch.zeros(B, dtype=torch.bool, device=start.device)
         if bool(sure.any()):

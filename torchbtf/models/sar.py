@@ -1147,7 +1147,7 @@ def _newton_direction(g: torch.Tensor, hess: torch.Tensor) -> torch.Tensor:
 
 
 def _trial_loglik(coef: torch.Tensor, support: Support, size: tuple[int, int], eqs, slices) -> torch.Tensor:
-    """Per-pixel profile log-likelihood ``(B,)`` (no σ̂, no derivatives): what a line search needs.
+    """Per-pixel profile log-likelihood ``(B,)`` alone (no derivatives): what a line search needs.
 
     ``det Λ`` on the data grid from its window (:func:`_det_window`: two small matmuls, no
     3×3 closed form over the grid) where the support has one.
@@ -1250,8 +1250,12 @@ def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int
     ``"ml"`` maximises the exact torus likelihood by Newton's method with the analytic
     Hessian, inside the stationary region (:func:`sar_region`, checked on an oversampled grid
     with tolerance ``tol``): from the LS estimate, or, where that is outside, from it shrunk
-    to 0.9 of the way to the region's boundary. Every step stays inside. ``max_iter`` bounds
-    the Newton steps; a fit that stops without converging warns (:class:`ConvergenceWarning`).
+    to 0.9 of the way to the region's boundary. Every step stays inside. The log-det part of
+    the Hessian is summed on the coarsest subgrid of the data's frequencies that agrees with
+    the next coarser one to ``HESS_CHECK`` (the full grid near the boundary); the likelihood
+    and gradient are exact, and :func:`sar_information` always uses the full grid.
+    ``max_iter`` bounds the Newton steps; a fit that stops without converging warns
+    (:class:`ConvergenceWarning`).
 
     Returns a dict with ``coef (B, T)``, ``sigma2 (B, C)`` (float64) and, for ``"ml"``,
     ``loglik (B,)`` and ``info`` (``converged``, ``iterations``, ``grad_norm``, ``margin`` =
@@ -1286,8 +1290,8 @@ def sar_fit(x: torch.Tensor, support: Support, method: str = "ls", max_iter: int
         raise ValueError(f"method must be 'ls' or 'ml', got {method!r}")
     grid = check_grid((H, W), support.radius)
     region = sar_region(support, grid, tol)
-    # The start needs a margin, not precision: shrunk on a grid of half the data's size, then
-    # the best point of the ray 0 → 0.9 · c · LS, then checked on the fine grid.
+    # The start needs a margin, not precision: LS shrunk on a grid of half the check grid's
+    # size (a sixteenth of the work), then checked on the check grid itself.
     coarse = check_grid((H, W), support.radius, factor=0.5)
     c = (sar_region(support, coarse, tol) if coarse != grid else region).shrink_into(coef, samples=8, steps=8)
     c_max = torch.where(c < 1, 0.9 * c, torch.ones_like(c))
