@@ -109,7 +109,7 @@ def run(dtype, repeats: int) -> tuple[list, list]:
         [(f"ML fit 256²×3, known non-causal SAR ({name}, {ml_known.info['iterations']} Newton it., "
           f"max coef error {ml_err:.4f})"), f"{t_ml:.2f} s", "–", "–", f"≤ {TARGETS['ml256']} s"],
         [(f"ML fit 256²×3, known full-1 SAR, {f1_sup.num_terms} terms ({name}, {f1_fit.info['iterations']} Newton "
-          f"it., max coef error {f1_err:.4f})"), (f"{t_f1:.2f} s ({t_f1 / t_f1_ls:.0f}× its LS fit, "
+          f"it., max coef error {f1_err:.4f})"), (f"{t_f1:.2f} s ({t_f1 / t_f1_ls:.2f}× its LS fit, "
          f"{t_f1_ls * 1e3:.1f} ms)"), "–", "–", f"≤ {TARGETS['ml40']} s"],
         [f"ML fit 256²×3, wood ({name}, {ml_wood['iterations']} it., converged={ml_wood['converged']})",
          f"{t_ml_wood:.2f} s", "–", "–", "–"],
