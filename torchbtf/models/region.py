@@ -158,24 +158,37 @@ class StationaryRegion:
         coefs = [torch.tensordot(vinv[k], vals, dims=1) for k in range(D + 1)]  # (B, ...) each
         shape = (B,) + (1,) * (vals.dim() - 2)
 
-        def at(c: torch.Tensor) -> torch.Tensor:
-            c = c.to(torch.float64).view(shape).to(vals.dtype)
-            v = coefs[D] * c  # (in place from here: several times faster for complex grids)
-            v += coefs[D - 1]
-            for q in reversed(coefs[:D - 1]):
+        def at(c: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+            q = coefs if idx is None else [v[idx] for v in coefs]
+            c = c.to(torch.float64).view(-1, *shape[1:]).to(vals.dtype)
+            v = q[D] * c  # (in place from here: several times faster for complex grids)
+            v += q[D - 1]
+            for qk in reversed(q[:D - 1]):
                 v *= c
-                v += q
+                v += qk
             return v
         return at
 
-    def _ray(self, coef: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
-        """``c (B,) ↦ det(c · coef)``: the model's closed form in ``c`` if it has one."""
+    def _ray(self, coef: torch.Tensor) -> Callable[..., torch.Tensor]:
+        """``c (B,) ↦ det(c · coef)``: the model's closed form in ``c`` if it has one.
+
+        Every ray also takes ``idx``: ``c`` is then for those batch entries only (the chord
+        refinement works on the entries that need it).
+        """
         if self.det_along is not None:
-            return self.det_along(coef)
+            along, B = self.det_along(coef), coef.shape[0]
+
+            def at(c: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+                if idx is None:
+                    return along(c)
+                full = torch.zeros(B, dtype=c.dtype, device=c.device)
+                full[idx] = c
+                return along(full)[idx]
+            return at
         if self.degree is not None and self.degree <= 4:
             return self._line(torch.zeros_like(coef), coef)
         c64 = coef.to(torch.float64)
-        return lambda c: self.det((c64 * c[:, None]).to(coef.dtype))
+        return lambda c, idx=None: self.det(((c64 if idx is None else c64[idx]) * c[:, None]).to(coef.dtype))
 
     def margin(self, coef: torch.Tensor) -> torch.Tensor:
         """``min_ω |det Λ(ω)|`` on the check grid, ``(B,)`` float64."""
@@ -227,13 +240,14 @@ class StationaryRegion:
         return clear.flatten(1).all(1)
 
     def _path_ok(self, ray, c0: torch.Tensor, c1: torch.Tensor, d0: torch.Tensor, d1: torch.Tensor,
-                 tol: float, depth: int = 4) -> torch.Tensor:
+                 tol: float, depth: int = 4, idx: torch.Tensor | None = None) -> torch.Tensor:
         """Whether the path ``c0 → c1`` is valid, ``(B,)``: the chord test, refined by halving.
 
         A chord that passes within ``tol`` of 0 while both ends are farther may be a curve
         that bends past 0 (a near miss): the interval is halved, up to ``depth`` times, until
         every piece's chord is clear (valid) or some sample has ``|det| < tol`` (invalid);
-        still unresolved at the last level, it counts as invalid.
+        still unresolved at the last level, it counts as invalid. Only the entries that need
+        it are refined (``idx``: their rows of the ray's batch).
         """
         ok = self._interval(d0, d1, tol)
         if depth == 0 or bool(ok.all()):
@@ -242,10 +256,16 @@ class StationaryRegion:
         need = ~ok & ends
         if not bool(need.any()):
             return ok
-        mid = torch.where(need, 0.5 * (c0 + c1), c1)
-        dm = ray(mid)
-        both = self._path_ok(ray, c0, mid, d0, dm, tol, depth - 1) & self._path_ok(ray, mid, c1, dm, d1, tol, depth - 1)
-        return torch.where(need, both, ok)
+        sub = need.nonzero().flatten()
+        rows = sub if idx is None else idx[sub]
+        c0s, c1s, d0s, d1s = c0[sub], c1[sub], d0[sub], d1[sub]
+        mid = 0.5 * (c0s + c1s)
+        dm = ray(mid, rows)
+        both = (self._path_ok(ray, c0s, mid, d0s, dm, tol, depth - 1, rows)
+                & self._path_ok(ray, mid, c1s, dm, d1s, tol, depth - 1, rows))
+        out = ok.clone()
+        out[sub] = both
+        return out
 
     def real_points_positive(self, d: torch.Tensor) -> torch.Tensor:
         """``det > 0`` at the self-conjugate frequencies ``ω ∈ {0, π}²`` of the grid, ``(B,)``."""
@@ -275,9 +295,13 @@ class StationaryRegion:
             return self._winding_ok_exact(d, strict)
         cols_ok, rows_ok = self._half_plane_loops(d)
         out = cols_ok.all(-1) & rows_ok.all(-1)
-        for b in (~out).nonzero().flatten().tolist():
+        hard = (~out).nonzero().flatten()
+        if hard.numel() == 1:  # one image: the phases of its other loops only
+            b = int(hard)
             out[b] = bool(self._winding_ok_exact(d[b:b + 1], False, (~cols_ok[b]).nonzero().flatten(),
                                                  (~rows_ok[b]).nonzero().flatten()))
+        elif hard.numel():  # a batch: all loops of those images at once
+            out[hard] = self._winding_ok_exact(d[hard], False)
         return out
 
     def _half_plane_loops(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -339,8 +363,10 @@ class StationaryRegion:
         """
         s64, step = start.to(torch.float64), (end - start).to(torch.float64)
 
-        def ray(c: torch.Tensor) -> torch.Tensor:
-            return self.det((s64 + step * c[:, None]).to(start.dtype))
+        def ray(c: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+            if idx is None:
+                return self.det((s64 + step * c[:, None]).to(start.dtype))
+            return self.det((s64[idx] + step[idx] * c[:, None]).to(start.dtype))
 
         B = start.shape[0]
         prev = self.det(start) if det_start is None else det_start

@@ -1002,6 +1002,30 @@ def _lag_sums(A: torch.Tensor, Bm: torch.Tensor, e1: torch.Tensor, e2: torch.Ten
     return out
 
 
+def _inverse3(lam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """:func:`_inverse` of ``(B, 3, 3, ...)`` matrices with every product written in place (ML's hot path)."""
+    m = [[lam[:, i, j] for j in range(3)] for i in range(3)]
+
+    def cof(a, b, c, d, out=None):
+        v = torch.mul(m[a[0]][a[1]], m[b[0]][b[1]], out=out)
+        return v.sub_(m[c[0]][c[1]] * m[d[0]][d[1]])
+
+    out = torch.empty_like(lam)
+    # adj[i][j] = cofactor[j][i], written straight into out
+    idx = {(0, 0): ((1, 1), (2, 2), (1, 2), (2, 1)), (1, 0): ((1, 2), (2, 0), (1, 0), (2, 2)),
+           (2, 0): ((1, 0), (2, 1), (1, 1), (2, 0)), (0, 1): ((0, 2), (2, 1), (0, 1), (2, 2)),
+           (1, 1): ((0, 0), (2, 2), (0, 2), (2, 0)), (2, 1): ((0, 1), (2, 0), (0, 0), (2, 1)),
+           (0, 2): ((0, 1), (1, 2), (0, 2), (1, 1)), (1, 2): ((0, 2), (1, 0), (0, 0), (1, 2)),
+           (2, 2): ((0, 0), (1, 1), (0, 1), (1, 0))}
+    for (i, j), args in idx.items():
+        cof(*args, out=out[:, i, j])
+    det = m[0][0] * out[:, 0, 0]
+    det.add_(m[0][1] * out[:, 1, 0]).add_(m[0][2] * out[:, 2, 0])
+    r = 1 / det
+    out.mul_(r[:, None, None])
+    return out, det
+
+
 _ML_PHASES: dict = {}
 
 
@@ -1037,7 +1061,8 @@ def _logdet_hessian(E: torch.Tensor, ix: dict, size: tuple[int, int], f: int = 1
     F2 = None
     for r0 in range(0, H, rb):
         Eb = E[:, :, r0:r0 + rb]
-        part = e1[:, r0:r0 + rb] @ ((Eb[:, ix["pi"]] * Eb[:, ix["qi"]]) @ e2)
+        prod = Eb[:, ix["pi"]]
+        part = e1[:, r0:r0 + rb] @ (prod.mul_(Eb[:, ix["qi"]]) @ e2)
         F2 = part if F2 is None else F2 + part
     hess = -F2.real[:, ix["pidx"], ix["u1"], ix["u2"]]
     if ix["zero"].numel():
@@ -1097,7 +1122,7 @@ def _loglik_derivatives(coef: torch.Tensor, support: Support, size: tuple[int, i
     C = support.planes
     dev = coef.device
     lam = sar_transfer(coef, support, (H, W))
-    M, det = _inverse(lam)
+    M, det = _inverse3(lam) if C == 3 else _inverse(lam)
     w = _half_weights(W, dev)
     s2 = _residual_variance(coef, eqs, slices)
     logdet = 0.5 * (det.real * det.real + det.imag * det.imag).log()  # (no hypot per frequency)
