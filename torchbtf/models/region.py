@@ -31,7 +31,19 @@ from collections.abc import Callable
 
 import torch
 
-__all__ = ["StationaryRegion", "check_grid"]
+__all__ = ["StationaryRegion", "check_grid", "min_abs"]
+
+
+def _abs2(d: torch.Tensor) -> torch.Tensor:
+    """``|d|²`` elementwise (for complex input several times faster than ``abs()``, a hypot)."""
+    return d.real * d.real + d.imag * d.imag if d.is_complex() else d * d
+
+
+def min_abs(d: torch.Tensor) -> torch.Tensor:
+    """``min |d|`` over all but the first dim, ``(B,)`` float64 (from ``|d|²``: no hypot per element)."""
+    if d.is_complex():
+        return _abs2(d).flatten(1).amin(1).sqrt().to(torch.float64)
+    return d.abs().flatten(1).amin(1).to(torch.float64)
 
 
 def check_grid(size: tuple[int, int] | None = None, radius: int = 1, factor: int = 2,
@@ -79,6 +91,19 @@ class StationaryRegion:
         torch's rfft half grid ``H × (W // 2 + 1)`` (Hermitian symmetry). With a layout, a
         complex determinant must also wind 0 times around 0 along every grid row and column
         (:meth:`_winding_ok`): this sees zeros that passed *between* the grid's points.
+    degree : int, optional
+        The determinant is a polynomial of this degree in ``c`` along every line
+        ``a + c·b`` of coefficient space, at every frequency (``C`` for a ``C``-plane model
+        whose symbol is affine in the coefficients). Rays are then evaluated from ``degree + 1``
+        determinants and per-frequency Horner sums (:meth:`_ray`) instead of one ``det`` call
+        per point.
+    window : callable, optional
+        ``coef (B, T) -> (B, n1, n2)``: the real coefficients of ``det`` as a trigonometric
+        polynomial (lag 0 in the middle), with ``degree``. Gives :meth:`step` a certificate
+        from the windows alone (no grid evaluation) for steps that are short against the margin.
+    evaluate : callable, optional
+        ``windows (B, n1, n2) -> (B, ...)``: such polynomials on the check grid (what ``det``
+        returns for the window of ``coef``). Gives :meth:`step` its per-frequency certificate.
 
     Examples
     --------
@@ -93,7 +118,9 @@ class StationaryRegion:
 
     def __init__(self, det: Callable[[torch.Tensor], torch.Tensor], tol: float,
                  det_along: Callable[[torch.Tensor], Callable[[torch.Tensor], torch.Tensor]] | None = None,
-                 grid: tuple[int, int] | None = None, layout: str | None = None):
+                 grid: tuple[int, int] | None = None, layout: str | None = None, degree: int | None = None,
+                 window: Callable[[torch.Tensor], torch.Tensor] | None = None,
+                 evaluate: Callable[[torch.Tensor], torch.Tensor] | None = None):
         if layout not in (None, "full", "half"):
             raise ValueError(f"layout must be None, 'full' or 'half', got {layout!r}")
         if layout == "half" and grid is None:
@@ -103,17 +130,69 @@ class StationaryRegion:
         self.det_along = det_along
         self.grid = grid
         self.layout = layout
+        if degree is not None and (not isinstance(degree, int) or degree < 1):
+            raise ValueError(f"degree must be a positive int, got {degree!r}")
+        if window is not None and degree is None:
+            raise ValueError("a determinant window needs its degree")
+        self.degree = degree
+        self.window = window
+        self.evaluate = evaluate if window is not None else None
 
-    def _ray(self, coef: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
-        """``c (B,) ↦ det(c · coef)``: the model's closed form in ``c`` if it has one."""
+    def _line(self, start: torch.Tensor, step: torch.Tensor) -> Callable[[torch.Tensor], torch.Tensor]:
+        """``c (B,) ↦ det(start + c · step)`` by Horner sums of the per-frequency polynomial.
+
+        Its ``degree + 1`` coefficients are interpolated from the determinants at
+        ``c = 0, 1/D, …, 1`` (one batched ``det`` call), so every further point costs a few
+        elementwise products instead of a ``det`` evaluation. Interpolation amplifies rounding
+        by at most ``‖V⁻¹‖ ≈ 30`` (D = 3): far below any tolerance.
+        """
+        D = self.degree
+        B, T = start.shape
+        s64, d64 = start.to(torch.float64), step.to(torch.float64)
+        nodes = torch.arange(D + 1, dtype=torch.float64, device=start.device) / D
+        pts = (s64[None] + nodes[:, None, None] * d64[None]).reshape((D + 1) * B, T)
+        vals = self.det(pts.to(start.dtype))
+        vals = vals.reshape(D + 1, B, *vals.shape[1:])
+        vinv = torch.linalg.inv(nodes[:, None] ** torch.arange(D + 1, dtype=torch.float64, device=start.device))
+        vinv = vinv.to(vals.dtype)
+        coefs = [torch.tensordot(vinv[k], vals, dims=1) for k in range(D + 1)]  # (B, ...) each
+        shape = (B,) + (1,) * (vals.dim() - 2)
+
+        def at(c: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+            q = coefs if idx is None else [v[idx] for v in coefs]
+            c = c.to(torch.float64).view(-1, *shape[1:]).to(vals.dtype)
+            v = q[D] * c  # (in place from here: several times faster for complex grids)
+            v += q[D - 1]
+            for qk in reversed(q[:D - 1]):
+                v *= c
+                v += qk
+            return v
+        return at
+
+    def _ray(self, coef: torch.Tensor) -> Callable[..., torch.Tensor]:
+        """``c (B,) ↦ det(c · coef)``: the model's closed form in ``c`` if it has one.
+
+        Every ray also takes ``idx``: ``c`` is then for those batch entries only (the chord
+        refinement works on the entries that need it).
+        """
         if self.det_along is not None:
-            return self.det_along(coef)
+            along, B = self.det_along(coef), coef.shape[0]
+
+            def at(c: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+                if idx is None:
+                    return along(c)
+                full = torch.zeros(B, dtype=c.dtype, device=c.device)
+                full[idx] = c
+                return along(full)[idx]
+            return at
+        if self.degree is not None and self.degree <= 4:
+            return self._line(torch.zeros_like(coef), coef)
         c64 = coef.to(torch.float64)
-        return lambda c: self.det((c64 * c[:, None]).to(coef.dtype))
+        return lambda c, idx=None: self.det(((c64 if idx is None else c64[idx]) * c[:, None]).to(coef.dtype))
 
     def margin(self, coef: torch.Tensor) -> torch.Tensor:
         """``min_ω |det Λ(ω)|`` on the check grid, ``(B,)`` float64."""
-        return self.det(coef).abs().flatten(1).amin(1).to(torch.float64)
+        return min_abs(self.det(coef))
 
     @staticmethod
     def _interval(d0: torch.Tensor, d1: torch.Tensor, tol: float) -> torch.Tensor:
@@ -128,33 +207,65 @@ class StationaryRegion:
         if not d0.is_complex():
             dist2 = torch.where(d0 * d1 <= 0, torch.zeros_like(d1), torch.minimum(d0 * d0, d1 * d1))
             return dist2.flatten(1).amin(1) >= tol * tol
-        v = d1 - d0
-        num = -(d0.real * v.real + d0.imag * v.imag)
-        den = v.real * v.real + v.imag * v.imag
-        t = (num / den.clamp_min(1e-300)).clamp(0, 1)
-        px, py = d0.real + t * v.real, d0.imag + t * v.imag
-        return (px * px + py * py).flatten(1).amin(1) >= tol * tol
+        # Screens: the chord keeps ≥ |d0| − |v| from 0 (v = d1 − d0), and, where d0 and d1 are
+        # at most 90° apart, ≥ min(|d0|, |d1|)/√2; the projection only where both fail (near
+        # the zeros). On contiguous real and imaginary parts, in place: a few passes.
+        x0, y0, x1, y1 = d0.real.contiguous(), d0.imag.contiguous(), d1.real.contiguous(), d1.imag.contiguous()
+        a0 = x0 * x0
+        a0.addcmul_(y0, y0)
+        a1 = x1 * x1
+        a1.addcmul_(y1, y1)
+        dot = x0 * x1
+        dot.addcmul_(y0, y1)
+        vv = a0 + a1
+        vv.add_(dot, alpha=-2)  # |d1 − d0|²
+        clear = (a0 >= 4 * vv) & (a0 >= 4 * tol * tol)
+        clear |= (dot >= 0) & (torch.minimum(a0, a1) >= 2 * tol * tol)
+        if bool(clear.all()):
+            return torch.ones(d0.shape[0], dtype=torch.bool, device=d0.device)
+        # The projection from these sums (|d0 + t v|² = a0 − 2t·num + t²|v|²), trusted where it
+        # is clear of tol² by more than its cancellation error; the rest exactly, point by point.
+        num = a0 - dot
+        t = (num / vv.clamp_min(1e-300)).clamp_(0, 1)
+        dist2 = a0 - t * (2 * num - t * vv)
+        clear |= dist2 >= 4 * tol * tol + 1e-13 * (a0 + a1)
+        if bool(clear.all()):
+            return torch.ones(d0.shape[0], dtype=torch.bool, device=d0.device)
+        hard = ~clear
+        h0, hv = d0[hard], d1[hard] - d0[hard]
+        num = -(h0.real * hv.real + h0.imag * hv.imag)
+        t = (num / (hv.real * hv.real + hv.imag * hv.imag).clamp_min(1e-300)).clamp(0, 1)
+        px, py = h0.real + t * hv.real, h0.imag + t * hv.imag
+        clear[hard] = (px * px + py * py) >= tol * tol
+        return clear.flatten(1).all(1)
 
     def _path_ok(self, ray, c0: torch.Tensor, c1: torch.Tensor, d0: torch.Tensor, d1: torch.Tensor,
-                 tol: float, depth: int = 4) -> torch.Tensor:
+                 tol: float, depth: int = 4, idx: torch.Tensor | None = None) -> torch.Tensor:
         """Whether the path ``c0 → c1`` is valid, ``(B,)``: the chord test, refined by halving.
 
         A chord that passes within ``tol`` of 0 while both ends are farther may be a curve
         that bends past 0 (a near miss): the interval is halved, up to ``depth`` times, until
         every piece's chord is clear (valid) or some sample has ``|det| < tol`` (invalid);
-        still unresolved at the last level, it counts as invalid.
+        still unresolved at the last level, it counts as invalid. Only the entries that need
+        it are refined (``idx``: their rows of the ray's batch).
         """
         ok = self._interval(d0, d1, tol)
         if depth == 0 or bool(ok.all()):
             return ok
-        ends = (d0.abs().flatten(1).amin(1) >= tol) & (d1.abs().flatten(1).amin(1) >= tol)
+        ends = (min_abs(d0) >= tol) & (min_abs(d1) >= tol)
         need = ~ok & ends
         if not bool(need.any()):
             return ok
-        mid = torch.where(need, 0.5 * (c0 + c1), c1)
-        dm = ray(mid)
-        both = self._path_ok(ray, c0, mid, d0, dm, tol, depth - 1) & self._path_ok(ray, mid, c1, dm, d1, tol, depth - 1)
-        return torch.where(need, both, ok)
+        sub = need.nonzero().flatten()
+        rows = sub if idx is None else idx[sub]
+        c0s, c1s, d0s, d1s = c0[sub], c1[sub], d0[sub], d1[sub]
+        mid = 0.5 * (c0s + c1s)
+        dm = ray(mid, rows)
+        both = (self._path_ok(ray, c0s, mid, d0s, dm, tol, depth - 1, rows)
+                & self._path_ok(ray, mid, c1s, dm, d1s, tol, depth - 1, rows))
+        out = ok.clone()
+        out[sub] = both
+        return out
 
     def real_points_positive(self, d: torch.Tensor) -> torch.Tensor:
         """``det > 0`` at the self-conjugate frequencies ``ω ∈ {0, π}²`` of the grid, ``(B,)``."""
@@ -173,21 +284,63 @@ class StationaryRegion:
         beside it (the winding is constant on a component of the region and 0 at ``a = 0``).
         Only loops the grid resolves (phase steps below π/2) are counted; ``strict``: an
         unresolved loop fails (e.g. a real determinant that changes sign between points).
+        A loop whose values all lie in one open half-plane through 0 winds 0 times, resolved
+        or not: only the other loops need phases (:meth:`_half_plane_loops`).
         """
         B = d.shape[0]
         if self.layout is None or not d.is_complex():
             return torch.ones(B, dtype=torch.bool, device=d.device)
         d = d.reshape(B, *d.shape[-2:])
+        if strict:
+            return self._winding_ok_exact(d, strict)
+        cols_ok, rows_ok = self._half_plane_loops(d)
+        out = cols_ok.all(-1) & rows_ok.all(-1)
+        hard = (~out).nonzero().flatten()
+        if hard.numel() == 1:  # one image: the phases of its other loops only
+            b = int(hard)
+            out[b] = bool(self._winding_ok_exact(d[b:b + 1], False, (~cols_ok[b]).nonzero().flatten(),
+                                                 (~rows_ok[b]).nonzero().flatten()))
+        elif hard.numel():  # a batch: all loops of those images at once
+            out[hard] = self._winding_ok_exact(d[hard], False)
+        return out
+
+    def _half_plane_loops(self, d: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Which grid loops of ``d (B, H, W')`` lie in the half-plane facing their first value.
+
+        Column loops (along dim −2) start at row 0; a full row of the half layout is row ``r``
+        of the half grid and the conjugate of row ``−r``: its values face ``d[r, 0]`` iff those
+        of row ``−r`` face ``d[−r, 0] = conj d[r, 0]``, so both half rows must pass.
+        Returns ``(B, W')`` for the columns and ``(B, H)`` for the rows.
+        """
+        def faces(ref: torch.Tensor) -> torch.Tensor:
+            return (d.real * ref.real + d.imag * ref.imag) > 0
+
+        cols = faces(d[:, :1]).all(-2)
+        rows = faces(d[:, :, :1]).all(-1)
+        if self.layout == "half":
+            H = d.shape[-2]
+            rows = rows & rows[:, (-torch.arange(H, device=d.device)) % H]
+        return cols, rows
+
+    def _winding_ok_exact(self, d: torch.Tensor, strict: bool, cols: torch.Tensor | None = None,
+                          rows_idx: torch.Tensor | None = None) -> torch.Tensor:
+        """The winding test from the phases, on the given column and row loops only (default all)."""
+        B = d.shape[0]
         H = d.shape[-2]
+        sel = d if rows_idx is None else d[:, rows_idx]
         if self.layout == "half":
             W, Wr = self.grid[1], d.shape[-1]
             neg = (-torch.arange(H, device=d.device)) % H
+            if rows_idx is not None:
+                neg = neg[rows_idx]
             idx = torch.arange(W - Wr, 0, -1, device=d.device)
-            rows = torch.cat([d, d[:, neg][:, :, idx].conj()], dim=-1)  # (B, H, W) full rows
+            rows = torch.cat([sel, d[:, neg][:, :, idx].conj()], dim=-1)  # (B, h, W) full rows
         else:
-            rows = d
+            rows = sel
 
         def winding(v: torch.Tensor, dim: int) -> torch.Tensor:
+            if v.shape[dim] == 0 or v.numel() == 0:
+                return torch.zeros(B, dtype=torch.float64, device=d.device)
             step = torch.angle(torch.roll(v, -1, dim) * v.conj())
             count = (step.sum(dim) / (2 * math.pi)).round().abs()
             # A loop whose phase jumps by π/2 or more between neighbours is not resolved by the
@@ -197,34 +350,116 @@ class StationaryRegion:
                 return torch.where(resolved, count, torch.ones_like(count)).amax(-1)
             return torch.where(resolved, count, torch.zeros_like(count)).amax(-1)
 
-        return (winding(d, -2) == 0) & (winding(rows, -1) == 0)
+        return (winding(d if cols is None else d[:, :, cols], -2) == 0) & (winding(rows, -1) == 0)
 
     def segment(self, start: torch.Tensor, end: torch.Tensor, samples: int = 2,
-                det_start: torch.Tensor | None = None) -> torch.Tensor:
+                det_start: torch.Tensor | None = None, det_end: torch.Tensor | None = None) -> torch.Tensor:
         """The margin along the segment ``start → end``, ``(B,)``: −1 where it may cross a zero.
 
         ``min |det|`` over the points ``c = 1/K, …, 1`` (``K = samples``) and the grid, or −1
         for a batch entry whose path is not valid at the region's tolerance (see
-        :meth:`_interval`: the chords between consecutive samples). ``det_start``: ``det(start)`` if already known.
+        :meth:`_interval`: the chords between consecutive samples). ``det_start``,
+        ``det_end``: ``det(start)``, ``det(end)`` if already known.
         """
         s64, step = start.to(torch.float64), (end - start).to(torch.float64)
 
-        def ray(c: torch.Tensor) -> torch.Tensor:
-            return self.det((s64 + step * c[:, None]).to(start.dtype))
+        def ray(c: torch.Tensor, idx: torch.Tensor | None = None) -> torch.Tensor:
+            if idx is None:
+                return self.det((s64 + step * c[:, None]).to(start.dtype))
+            return self.det((s64[idx] + step[idx] * c[:, None]).to(start.dtype))
 
         B = start.shape[0]
         prev = self.det(start) if det_start is None else det_start
         out = torch.full((B,), torch.inf, dtype=torch.float64, device=start.device)
         ok = torch.ones(B, dtype=torch.bool, device=start.device)
         for k in range(1, samples + 1):
-            cur = ray(torch.full((B,), k / samples, dtype=torch.float64, device=start.device))
+            if k == samples and det_end is not None:
+                cur = det_end
+            else:
+                cur = ray(torch.full((B,), k / samples, dtype=torch.float64, device=start.device))
             c0 = torch.full((B,), (k - 1) / samples, dtype=torch.float64, device=start.device)
             ok &= self._path_ok(ray, c0, torch.full_like(c0, k / samples), prev, cur, self.tol)
             if k == samples:
                 ok &= self._winding_ok(cur)
-            out = torch.minimum(out, cur.abs().flatten(1).amin(1).to(torch.float64))
+            out = torch.minimum(out, min_abs(cur))
             prev = cur
         return torch.where(ok, out, torch.full_like(out, -1.0))
+
+    def _step_windows(self, start: torch.Tensor, end: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The determinant window along ``start → end`` as a polynomial in c: ``(D + 1, B, n1, n2)``.
+
+        Interpolated from the windows at ``c = 0, 1/D, …, 1``; also returns a bound on the
+        interpolation's rounding, ``(B,)``, and the window at ``end``.
+        """
+        B, T = start.shape
+        D = self.degree
+        s64, d64 = start.to(torch.float64), (end - start).to(torch.float64)
+        nodes = torch.arange(D + 1, dtype=torch.float64, device=start.device) / D
+        win = self.window((s64[None] + nodes[:, None, None] * d64[None]).reshape((D + 1) * B, T))
+        win = win.to(torch.float64).reshape(D + 1, B, *win.shape[-2:])
+        vinv = torch.linalg.inv(nodes[:, None] ** torch.arange(D + 1, dtype=torch.float64, device=start.device))
+        return torch.tensordot(vinv, win, dims=1), 1e-12 * win.abs().sum((0, 2, 3)), win[D]
+
+    def step_bound(self, start: torch.Tensor, end: torch.Tensor) -> torch.Tensor:
+        """``max_{ω, c ∈ [0, 1]} |det(start + c (end − start)) − det(start)|`` bounded above, ``(B,)``.
+
+        With the determinant window (``window``) of degree D along the segment,
+        ``W(c) = Σ_k c^k P_k`` (interpolated from D + 1 windows); the bound is
+        ``Σ_{k ≥ 1} ‖P_k‖₁``, valid at every frequency, on the grid or between its points.
+        Infinite without a window.
+        """
+        if self.window is None:
+            return torch.full((start.shape[0],), math.inf, dtype=torch.float64, device=start.device)
+        P, err, _ = self._step_windows(start, end)
+        return P[1:].abs().sum((0, 2, 3)) + err
+
+    def step(self, start: torch.Tensor, end: torch.Tensor, threshold: torch.Tensor,
+             det_start: torch.Tensor | None = None, margin_start: torch.Tensor | None = None, samples: int = 2
+             ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Whether an optimiser step ``start → end`` stays in the region with ``segment ≥ threshold``.
+
+        The decision of ``segment(start, end, samples) >= threshold`` (``threshold ≥ tol``),
+        cheaper where the step is short against the margin. With the determinant window of
+        degree D along the step, ``det_ω(c) = d_0(ω) + Σ_{k≥1} c^k q_k(ω)``: where
+        ``|d_0(ω)| − Σ_k |q_k(ω)| ≥ threshold`` at every frequency (first tried with the
+        window's ℓ1 norms, ``margin(start) −`` :meth:`step_bound`, then on the grid with
+        ``evaluate``), every point of the segment has ``|det| ≥ threshold``, each ``det(ω)``
+        moves inside a disc around its start value that keeps ``threshold`` away from 0 (so
+        every chord test passes) and only the end point's winding numbers are checked;
+        otherwise :meth:`segment` decides. Returns ``(ok (B,), det(end), margin(end))``.
+        """
+        B = start.shape[0]
+        thr = torch.as_tensor(threshold, dtype=torch.float64, device=start.device).expand(B)
+        if det_start is None:
+            det_start = self.det(start)
+        if margin_start is None:
+            margin_start = min_abs(det_start)
+        sure = torch.zeros(B, dtype=torch.bool, device=start.device)
+        if self.window is not None:
+            P, err, w_end = self._step_windows(start, end)
+            sure = (margin_start.to(torch.float64) - P[1:].abs().sum((0, 2, 3)) - err) >= thr
+        # det(end) from the window already at hand where the region can evaluate windows
+        d_end = self.det(end) if self.evaluate is None else self.evaluate(w_end)
+        m_end = min_abs(d_end)
+        if self.evaluate is not None and not bool(sure.all()):
+            idx = (~sure).nonzero().flatten()
+            D = P.shape[0] - 1
+            q = self.evaluate(P[1:, idx].reshape(D * idx.numel(), *P.shape[-2:]))
+            q = q.reshape(D, idx.numel(), *q.shape[1:])
+            room = _abs2(det_start[idx])  # |d_0| − Σ_k |q_k|, in place
+            room.sqrt_()
+            for k in range(D):
+                room -= _abs2(q[k]).sqrt_()
+            lb = room.flatten(1).amin(1) - err[idx]
+            sure[idx] = lb >= thr[idx]
+        ok = torch.zeros(B, dtype=torch.bool, device=start.device)
+        if bool(sure.any()):
+            ok[sure] = self._winding_ok(d_end[sure])
+        rest = ~sure
+        if bool(rest.any()):
+            seg = self.segment(start[rest], end[rest], samples, det_start=det_start[rest], det_end=d_end[rest])
+            ok[rest] = seg >= thr[rest]
+        return ok, d_end, m_end
 
     def contains(self, coef: torch.Tensor, samples: int = 16, tol: float | None = None) -> torch.Tensor:
         """Whether each coefficient vector is in the region, ``(B,)`` bool.
@@ -238,16 +473,33 @@ class StationaryRegion:
         that has vanished again.
         """
         tol = self.tol if tol is None else float(tol)
-        d = self.det(coef)
-        if d.is_complex():
-            end = (d.abs().flatten(1).amin(1) >= tol) & self._winding_ok(d) & self.real_points_positive(d)
-            if self.layout is None:
-                end = torch.zeros_like(end)
-        else:
-            end = d.flatten(1).amin(1) >= tol
+        end = self._point_ok(self.det(coef), tol)
         if bool(end.all()):
             return end
         return end | (self.shrink(coef, tol, samples, steps=0) >= 1)
+
+    def shrink_into(self, coef: torch.Tensor, samples: int = 16, steps: int = 24, tol: float | None = None
+                    ) -> torch.Tensor:
+        """1 where :meth:`contains` accepts ``coef``, elsewhere :meth:`shrink`'s factor, ``(B,)`` float64.
+
+        The same decisions as ``contains`` then ``shrink`` on the entries outside, with the
+        ray's samples checked once (``contains`` shrinks with ``steps=0`` to test the path).
+        """
+        tol = self.tol if tol is None else float(tol)
+        end = self._point_ok(self.det(coef), tol)
+        c = torch.ones(coef.shape[0], dtype=torch.float64, device=coef.device)
+        if not bool(end.all()):
+            c[~end] = self.shrink(coef[~end], tol, samples, steps)
+        return c
+
+    def _point_ok(self, d: torch.Tensor, tol: float) -> torch.Tensor:
+        """:meth:`contains`' test of the point itself (without the path from 0), ``(B,)``."""
+        if d.is_complex():
+            end = (min_abs(d) >= tol) & self._winding_ok(d) & self.real_points_positive(d)
+            if self.layout is None:
+                end = torch.zeros_like(end)
+            return end
+        return d.flatten(1).amin(1) >= tol
 
     def shrink(self, coef: torch.Tensor, tol: float | None = None, samples: int = 16, steps: int = 24,
                accept: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
