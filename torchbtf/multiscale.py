@@ -147,30 +147,20 @@ def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False
     times finer. Exact for any size (no resampling of a coarse grid). ``trace``: only the real
     trace ``(B, h, w)``.
     """
-    from .models.sar import _inverse  # closed-form C <= 3 inverse of the SAR synthesis
+    from .models.sar import _rotate, _rotated_inverse, radial_gain
 
-    H, W = size
-    B, C = p.sigma2.shape
-    R = max(p.support.radius, 0)
-    n = 2 * R + 1
-    dev = p.coef.device
-    K = torch.zeros(B, C * C * n * n, dtype=torch.float64, device=dev)
-    idx = [((i * C + j) * n + s[0] + R) * n + s[1] + R for i, j, s in p.support.terms]
-    K[:, idx] = p.coef.to(torch.float64)
-    K = K.reshape(B, C, C, n, n)
-    s = torch.arange(-R, R + 1, dtype=torch.float64, device=dev)
-    t1, t2 = (t.to(torch.float64) for t in grid)
-    e1 = torch.exp(1j * 2 * math.pi * d * s[:, None] * t1[None] / H)  # (n, h)
-    e2 = torch.exp(1j * 2 * math.pi * d * s[:, None] * t2[None] / W)  # (n, w)
-    lam = -(e1.T @ (K.to(torch.complex128).reshape(B * C * C, n, n) @ e2)).reshape(B, C, C, t1.numel(), t2.numel())
-    lam.diagonal(dim1=1, dim2=2).add_(1)
-    F, _ = _inverse(lam, p.sigma2.to(torch.float64).sqrt())  # Λ^{-1} Σ^{1/2}
-    if getattr(p, "radial", None) is not None:  # the level's band-limit factor, at its own frequency d f
-        from .models.sar import _apply_radial, _radial_matrix
-
-        F = _apply_radial(F, _radial_matrix(p.radial, p.radial_basis, d * _radial_frequency(size, grid)))
+    rad = getattr(p, "radial", None)
+    U = None if rad is None else p.radial_basis
+    # F = B M Λ^{-1} Σ^{1/2}, M = U diag(sqrt g) Uᵀ: Uᵀ and Σ^{1/2} folded into the adjugate's
+    # windows (sar._rotated_inverse), then one row scaling and real C × C products.
+    F, _ = _rotated_inverse(p.coef, p.support, size, basis=U, scale=p.sigma2.to(torch.float64).sqrt(),
+                            dilation=d, grid=grid)
+    if rad is not None:  # the level's band-limit factor, at its own frequency d f
+        F.mul_(radial_gain(rad, d * _radial_frequency(size, grid)).sqrt()[:, :, None])
+        if U is not None:
+            F = _rotate(U.to(torch.float64), F)
     if p.basis is not None:
-        F = torch.einsum("bik,bkjhw->bijhw", p.basis.to(torch.complex128), F)
+        F = _rotate(p.basis.to(torch.float64), F)
     if trace:
         return (F.real ** 2 + F.imag ** 2).sum((1, 2))
     return torch.einsum("bikhw,bjkhw->bijhw", F, F.conj())

@@ -370,20 +370,85 @@ def radial_gain(gain_db: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
     return torch.exp(v * (math.log(10) / 10)).reshape(*g.shape[:-1], *f.shape)
 
 
-def _radial_matrix(radial: torch.Tensor, basis: torch.Tensor | None, f: torch.Tensor) -> torch.Tensor:
-    """Amplitudes ``sqrt g_k (B, C, *f)`` (``basis`` None) or ``M = U diag(sqrt g) Uᵀ (B, C, C, *f)``."""
+def _radial_matrix(radial: torch.Tensor, basis: torch.Tensor | None, f: torch.Tensor):
+    """The radial factor ``M = U diag(sqrt g) Uᵀ`` at frequencies ``f``, for :func:`_apply_radial`.
+
+    Amplitudes ``sqrt g_k (B, C, *f)`` (``basis`` None: ``M`` is diagonal), else the pair
+    ``(U (B, C, C) float64, sqrt g (B, C, *f))``: ``M`` is never formed (applying it as two
+    real ``C × C`` products is several times cheaper than a per-frequency matrix product).
+    """
     amp = radial_gain(radial, f).sqrt()
     if basis is None:
         return amp
-    U = basis.to(torch.float64)
-    return torch.einsum("bik,bk...,bjk->bij...", U, amp, U)
+    return basis.to(torch.float64), amp
 
 
-def _apply_radial(F: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+def _rotate(U: torch.Tensor, F: torch.Tensor, transpose: bool = False) -> torch.Tensor:
+    """``U F`` (or ``Uᵀ F``) for real ``U (B, C, C)`` and ``F (B, C, ...)`` (complex or real): one bmm."""
+    B, C = F.shape[:2]
+    X = torch.view_as_real(F.contiguous()) if F.is_complex() else F.contiguous()
+    U = U.transpose(1, 2) if transpose else U
+    Y = torch.bmm(U.to(X.dtype), X.reshape(B, C, -1)).reshape(X.shape)
+    return torch.view_as_complex(Y) if F.is_complex() else Y
+
+
+def _apply_radial(F: torch.Tensor, R) -> torch.Tensor:
     """``M F`` for a full filter ``F (B, C, C, h, w)`` and :func:`_radial_matrix` ``R``."""
-    if R.dim() == F.dim() - 1:  # diagonal M: scale row i
+    if isinstance(R, torch.Tensor):  # diagonal M: scale row i
         return F * R[:, :, None].to(F.real.dtype)
-    return torch.einsum("bikhw,bkjhw->bijhw", R.to(F.dtype), F)
+    U, amp = R
+    G = _rotate(U, F, transpose=True)
+    G.mul_(amp[:, :, None].to(G.real.dtype))
+    return _rotate(U, G)
+
+
+def _rotated_inverse(coef: torch.Tensor, support: Support, size: tuple[int, int], basis: torch.Tensor | None = None,
+                     scale: torch.Tensor | None = None, dilation: int = 1, grid=None
+                     ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``Uᵀ Λ^{-1} diag(scale)`` at ``dilation`` times the frequencies of the rfft half grid of ``size``.
+
+    ``grid``: row and column indices of that half grid (default: all of it); ``basis`` ``U``
+    (B, C, C) real (None: identity); ``scale (B, C)`` scales the columns (None: 1). For C ≤ 3
+    the adjugate and the determinant are exact trigonometric polynomials (:func:`_adjugate_polys`)
+    with ``Uᵀ`` and ``scale`` folded into their small coefficient windows, evaluated by two
+    matmuls each (as :func:`sar_filter`): no elementwise 3 × 3 algebra on the grid.
+    Returns complex128 ``(B, C, C, h, w)`` and ``det Λ (B, h, w)``.
+    """
+    H, W = size
+    dev = coef.device
+    if grid is None:
+        t1 = torch.arange(H, dtype=torch.float64, device=dev)
+        t2 = torch.arange(W // 2 + 1, dtype=torch.float64, device=dev)
+    else:
+        t1, t2 = (t.to(torch.float64) for t in grid)
+
+    def phases(R, t, n):
+        s = torch.arange(-R, R + 1, dtype=torch.float64, device=dev)
+        return torch.exp(1j * 2 * math.pi * dilation * s[:, None] * t[None, :] / n)
+
+    B, C = coef.shape[0], support.planes
+    if C <= 3 and not _is_diagonal(support):
+        adj, det_poly = _adjugate_polys(coef, support)
+        n = det_poly.shape[-1]
+        P = torch.stack([a for row in adj for a in row], 1).reshape(B, C, C, n, n)
+        if scale is not None:
+            P = P * scale.to(torch.float64)[:, None, :, None, None]
+        if basis is not None:
+            P = _rotate(basis.to(torch.float64), P, transpose=True)
+        e1, e2 = phases(n // 2, t1, H), phases(n // 2, t2, W)
+        det = _evaluate(det_poly, e1, e2)
+        vals = _evaluate(P.reshape(B * C * C, n, n), e1, e2).reshape(B, C, C, t1.numel(), t2.numel())
+        vals.mul_((1 / det)[:, None, None])
+        return vals, det
+    K, R = _coef_kernel(coef.to(torch.float64), support)
+    n = 2 * R + 1
+    e1, e2 = phases(R, t1, H), phases(R, t2, W)
+    lam = -(e1.T @ (K.to(torch.complex128).reshape(B * C * C, n, n) @ e2)).reshape(B, C, C, t1.numel(), t2.numel())
+    lam.diagonal(dim1=1, dim2=2).add_(1)
+    inv, det = _inverse(lam, None if scale is None else scale.to(torch.float64))
+    if basis is not None:
+        inv = _rotate(basis.to(torch.float64), inv, transpose=True)
+    return inv, det
 
 
 def _ring_index(f: torch.Tensor, W: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -1471,11 +1536,11 @@ class SAREstimator(nn.Module):
             return g, _inverse_power(coef, support, grid, radial=g, radial_basis=rbasis)
 
         def _band_model(coef, sigma2):
-            lam = sar_transfer(coef, support, bgrid)
-            inv = torch.diag_embed(1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2) \
-                if _is_diagonal(support) else _inverse(lam)[0]
-            if rbasis is not None:
-                inv = torch.einsum("bki,bkjhw->bijhw", rbasis.to(inv.dtype), inv)
+            if _is_diagonal(support):
+                lam = sar_transfer(coef, support, bgrid)
+                inv = torch.diag_embed(1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2)
+            else:  # Uᵀ Λ^{-1}: the components' filters
+                inv = _rotated_inverse(coef, support, bgrid, basis=rbasis)[0]
             model = ((inv.real ** 2 + inv.imag ** 2) * sigma2.to(torch.float64)[:, None, :, None, None]).sum(2)
             return model.reshape(B * C, bgrid[0], -1)
 
@@ -1586,10 +1651,15 @@ def _inverse_power(coef: torch.Tensor, support: Support, size, poly: bool = True
     """
     H, W = size
     if radial is not None:
-        lam = sar_transfer(coef, support, (H, W))
-        inv = _inverse(lam)[0] if not _is_diagonal(support) else torch.diag_embed(
-            1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2)
-        inv = _apply_radial(inv, _radial_matrix(radial, radial_basis, _radial_freq((H, W), coef.device)))
+        if _is_diagonal(support):
+            lam = sar_transfer(coef, support, (H, W))
+            inv = torch.diag_embed(1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2)
+            inv = _apply_radial(inv, _radial_matrix(radial, radial_basis, _radial_freq((H, W), coef.device)))
+        else:  # M Λ^{-1} = U diag(sqrt g) (Uᵀ Λ^{-1}), Uᵀ folded into the adjugate's windows
+            amp = radial_gain(radial, _radial_freq((H, W), coef.device)).sqrt()[:, :, None]  # (B, C, 1, h, w)
+            inv = _rotated_inverse(coef, support, (H, W), basis=radial_basis)[0].mul_(amp)
+            if radial_basis is not None:
+                inv = _rotate(radial_basis.to(torch.float64), inv)
         return inv.real ** 2 + inv.imag ** 2
     C = support.planes
     if poly and not _is_diagonal(support) and C <= 3:
