@@ -1,5 +1,6 @@
 """SAR model: an independent sparse generator, parameter recovery, synthesis statistics, errors."""
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -464,3 +465,50 @@ def test_standard_errors_are_infinite_where_the_information_is_singular():
     assert bool((se > 0).all())
     if float(lam.min()) <= 0:
         assert bool(torch.isinf(se).all()) and ml.info["local_max"] == [False]
+
+
+@pytest.mark.parametrize("support", [Support.nearest(3, planes=3), Support.nearest(2, planes=2).diagonal(),
+                                     Support.nearest(4, planes=3, kind="half")])
+def test_fast_filter_algebra_equals_the_plain_formulas(support):
+    """The speed paths (adjugate polynomials with Uᵀ and Σ^{1/2} folded in, the band-limit factor
+    as two real C×C products, the periodic spectrum without an inverse FFT) against dense algebra."""
+    from torchbtf.metrics import _periodic_component
+    from torchbtf.models.sar import (
+        _apply_radial,
+        _radial_freq,
+        _radial_matrix,
+        _rotated_inverse,
+        radial_gain,
+        sar_transfer,
+    )
+    from torchbtf.models.spectral import kl_basis, periodic_spectrum
+
+    g = torch.Generator().manual_seed(0)
+    B, C = 2, support.planes
+    coef = 0.15 * torch.randn(B, len(support.terms), generator=g, dtype=torch.float64)
+    U = kl_basis(torch.rand(B, C, 8, 8, generator=g))[1]
+    scale = torch.rand(B, C, generator=g, dtype=torch.float64) + 0.5
+    size = (12, 10)
+    for d in (1, 2):
+        # Λ_ij(d ω) = δ_ij − Σ_s a_{s,i,j} exp(+i d ω·s), term by term
+        w1 = 2 * math.pi * d * torch.arange(size[0], dtype=torch.float64)[:, None] / size[0]
+        w2 = 2 * math.pi * d * torch.arange(size[1] // 2 + 1, dtype=torch.float64)[None, :] / size[1]
+        lam = torch.eye(C, dtype=torch.complex128)[None, :, :, None, None].repeat(B, 1, 1, *w1.shape[:1], w2.shape[1])
+        for k, (i, j, (s1, s2)) in enumerate(support.terms):
+            lam[:, i, j] -= coef[:, k, None, None] * torch.exp(1j * (w1 * s1 + w2 * s2))
+        if d == 1:
+            assert torch.allclose(lam, sar_transfer(coef, support, size), atol=1e-12)
+        ref = torch.linalg.inv(lam.permute(0, 3, 4, 1, 2)).permute(0, 3, 4, 1, 2) * scale[:, None, :, None, None]
+        ref = torch.einsum("bki,bkjhw->bijhw", U.to(ref.dtype), ref)
+        got, det = _rotated_inverse(coef, support, size, basis=U, scale=scale, dilation=d)
+        assert torch.allclose(got, ref, rtol=1e-10, atol=1e-12)
+        assert torch.allclose(det, torch.linalg.det(lam.permute(0, 3, 4, 1, 2)), rtol=1e-10, atol=1e-12)
+    F = torch.randn(B, C, C, *size, dtype=torch.complex128, generator=g)
+    radial = torch.randn(B, C, 17, generator=g, dtype=torch.float64)
+    f = _radial_freq((size[0], 2 * (size[1] - 1)), None)
+    amp = radial_gain(radial, f).sqrt()
+    M = torch.einsum("bik,bkhw,bjk->bijhw", U, amp, U)
+    assert torch.allclose(_apply_radial(F, _radial_matrix(radial, U, f)),
+                          torch.einsum("bikhw,bkjhw->bijhw", M.to(F.dtype), F), rtol=1e-12, atol=1e-12)
+    x = torch.rand(B, C, 9, 14, generator=g, dtype=torch.float64)
+    assert torch.allclose(periodic_spectrum(x), torch.fft.rfft2(_periodic_component(x)), rtol=1e-10, atol=1e-10)

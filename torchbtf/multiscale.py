@@ -147,7 +147,7 @@ def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False
     times finer. Exact for any size (no resampling of a coarse grid). ``trace``: only the real
     trace ``(B, h, w)``.
     """
-    from .models.sar import _rotate, _rotated_inverse, radial_gain
+    from .models.sar import _abs2, _radial_power, _rotate, _rotated_inverse
 
     rad = getattr(p, "radial", None)
     U = None if rad is None else p.radial_basis
@@ -156,13 +156,13 @@ def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False
     F, _ = _rotated_inverse(p.coef, p.support, size, basis=U, scale=p.sigma2.to(torch.float64).sqrt(),
                             dilation=d, grid=grid)
     if rad is not None:  # the level's band-limit factor, at its own frequency d f
-        F.mul_(radial_gain(rad, d * _radial_frequency(size, grid)).sqrt()[:, :, None])
+        F.mul_(_radial_power(rad, d * _radial_frequency(size, grid))[:, :, None])
         if U is not None:
             F = _rotate(U.to(torch.float64), F)
     if p.basis is not None:
         F = _rotate(p.basis.to(torch.float64), F)
     if trace:
-        return (F.real ** 2 + F.imag ** 2).sum((1, 2))
+        return _abs2(F).sum((1, 2))
     return torch.einsum("bikhw,bjkhw->bijhw", F, F.conj())
 
 
@@ -281,14 +281,21 @@ def octave_gain(gains: torch.Tensor, f: torch.Tensor, _interp=None) -> torch.Ten
     Gain ``j`` sits at the geometric centre ``2^(-1.5-j)`` of octave ``(2^(-2-j), 2^(-1-j)]``; in
     between, the dB values are interpolated linearly in ``log2 f``; outside, held constant.
     """
-    lo, hi, t = _interp if _interp is not None else _gain_interp(f, gains.shape[1])
-    return torch.exp((gains[:, lo] * (1 - t) + gains[:, hi] * t) * (math.log(10) / 10))
+    A = _interp if _interp is not None else _gain_interp(f, gains.shape[1])
+    v = gains.to(torch.float64) @ A  # the interpolation as one matmul
+    return torch.exp(v.mul_(math.log(10) / 10)).reshape(gains.shape[0], *f.shape)
 
 
-def _gain_interp(f: torch.Tensor, J: int):
-    pos = (-torch.log2(f.clamp_min(1e-300)) - 1.5).clamp(0, J - 1)
+def _gain_interp(f: torch.Tensor, J: int) -> torch.Tensor:
+    """The interpolation of :func:`octave_gain` as a matrix ``(J, f.numel())``."""
+    pos = (-torch.log2(f.to(torch.float64).flatten().clamp_min(1e-300)) - 1.5).clamp(0, J - 1)
     lo = pos.floor().long().clamp(max=J - 1)
-    return lo, (lo + 1).clamp(max=J - 1), pos - lo
+    hi = (lo + 1).clamp(max=J - 1)
+    t = pos - lo
+    col = torch.arange(pos.numel(), device=f.device)
+    A = torch.zeros(J, pos.numel(), dtype=torch.float64, device=f.device)
+    A.index_put_((lo, col), 1 - t, accumulate=True)
+    return A.index_put_((hi, col), t, accumulate=True)
 
 
 def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = True
@@ -306,14 +313,15 @@ def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = 
     Shape:
         ``x (B, C, H, W)`` (the training image) → crossover ``(B,)``, gains ``(B, J)`` or None.
     """
-    from .metrics import _periodic_component
+    from .models.sar import _abs2
+    from .models.spectral import periodic_spectrum
 
     H, W = x.shape[-2:]
     B = x.shape[0]
     dev = levels[0].coef.device
-    y = _periodic_component(x.to(torch.float64).to(dev))
-    y = y - y.mean((-2, -1), keepdim=True)
-    P = (torch.fft.rfft2(y).abs() ** 2).sum(1) / (H * W)  # (B, H, Wr)
+    Y = periodic_spectrum(x.to(dev))
+    Y[..., 0, 0] = 0  # the mean
+    P = _abs2(Y).sum(1) / (H * W)  # (B, H, Wr)
     grid = _grid((H, W), dev)
     f = _radial_frequency((H, W), grid)
     wcol = half_weights(W, dev)

@@ -360,14 +360,33 @@ def radial_gain(gain_db: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
     >>> g.tolist()
     [[1.0, 1.0]]
     """
+    return _radial_power(gain_db, f, 1.0)
+
+
+def _radial_interp(f: torch.Tensor) -> torch.Tensor:
+    """The linear interpolation from :data:`RADIAL_NODES` to the frequencies ``f`` as a matrix ``(K, f.numel())``."""
     K = len(RADIAL_NODES)
-    pos = ((f.to(torch.float64) * (2 * RADIAL_RINGS)) - 0.5).clamp(0, K - 1)
+    pos = ((f.to(torch.float64).flatten() * (2 * RADIAL_RINGS)) - 0.5).clamp(0, K - 1)
     lo = pos.floor().long().clamp(max=K - 1)
     hi = (lo + 1).clamp(max=K - 1)
     t = pos - lo
+    A = torch.zeros(K, pos.numel(), dtype=torch.float64, device=f.device)
+    col = torch.arange(pos.numel(), device=f.device)
+    A.index_put_((lo, col), 1 - t, accumulate=True)
+    return A.index_put_((hi, col), t, accumulate=True)
+
+
+def _radial_power(gain_db: torch.Tensor, f: torch.Tensor, p: float = 0.5) -> torch.Tensor:
+    """``g^p`` of :func:`radial_gain` (``p = 0.5``: the amplitude), the interpolation as one matmul."""
     g = gain_db.to(torch.float64)
-    v = g[..., lo.flatten()] * (1 - t.flatten()) + g[..., hi.flatten()] * t.flatten()
-    return torch.exp(v * (math.log(10) / 10)).reshape(*g.shape[:-1], *f.shape)
+    v = g.reshape(-1, g.shape[-1]) @ _radial_interp(f)
+    return torch.exp(v.mul_(p * math.log(10) / 10)).reshape(*g.shape[:-1], *f.shape)
+
+
+def _abs2(x: torch.Tensor) -> torch.Tensor:
+    """``|x|²`` of a complex tensor: one pass over its real view (twice as fast as ``x.real ** 2 + x.imag ** 2``)."""
+    r = torch.view_as_real(x)
+    return torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1])
 
 
 def _radial_matrix(radial: torch.Tensor, basis: torch.Tensor | None, f: torch.Tensor):
@@ -377,7 +396,7 @@ def _radial_matrix(radial: torch.Tensor, basis: torch.Tensor | None, f: torch.Te
     ``(U (B, C, C) float64, sqrt g (B, C, *f))``: ``M`` is never formed (applying it as two
     real ``C × C`` products is several times cheaper than a per-frequency matrix product).
     """
-    amp = radial_gain(radial, f).sqrt()
+    amp = _radial_power(radial, f)
     if basis is None:
         return amp
     return basis.to(torch.float64), amp
@@ -477,7 +496,7 @@ def _ring_target(z: torch.Tensor, extra: torch.Tensor | None = None) -> tuple[to
     periodic component lacks).
     """
     H, W = z.shape[-2:]
-    P = (torch.fft.rfft2(z.to(torch.float64)).abs() ** 2).sum(1) / (H * W)
+    P = _abs2(torch.fft.rfft2(z.to(torch.float64))).sum(1) / (H * W)
     ti, tw = _ring_index(_radial_freq((H, W), z.device), W)
     target, wt = _ring_means(P, ti, tw)
     if extra is not None:
@@ -510,17 +529,14 @@ def fit_radial_gain(model: torch.Tensor, model_size: tuple[int, int], z: torch.T
     A[mi.flatten()[ok], ok.nonzero().flatten()] = mw.flatten()[ok]
     msum = A.sum(1)
     A = A / msum.clamp_min(1e-300)[:, None]
-    pos = ((f.flatten() * (2 * RADIAL_RINGS)) - 0.5).clamp(0, K - 1)
-    lo = pos.floor().long().clamp(max=K - 1)
-    hi = (lo + 1).clamp(max=K - 1)
-    t = pos - lo
+    interp = _radial_interp(f)
     mod = model.reshape(model.shape[0], -1).to(torch.float64)
     valid = (wt > 0) & (msum > 0)
     g = mod.new_zeros(mod.shape[0], K) if start is None else start.to(torch.float64).clone()
     tdb = 10 * torch.log10(tgt.clamp_min(1e-300))
     c = math.log(10) / 10
     for _ in range(iters):
-        m = (mod * torch.exp((g[:, lo] * (1 - t) + g[:, hi] * t) * c)) @ A.T
+        m = (mod * torch.exp((g @ interp).mul_(c))) @ A.T
         step = tdb - 10 * torch.log10(m.clamp_min(1e-300))
         g = (g + torch.where(valid, step, torch.zeros_like(step))).clamp(-RADIAL_MAX_DB, RADIAL_MAX_DB)
     if not bool(valid.all()):
@@ -676,16 +692,22 @@ def _adjugate_polys(coef: torch.Tensor, support: Support) -> tuple[list[list[tor
         det = _polymul(m[0][0], m[1][1]) - _polymul(m[0][1], m[1][0])
         adj = [[m[1][1], -m[0][1]], [-m[1][0], m[0][0]]]
     else:
-        def cof(a, b, c, d):
-            return _polymul(m[a[0]][a[1]], m[b[0]][b[1]]) - _polymul(m[c[0]][c[1]], m[d[0]][d[1]])
-
-        c00 = cof((1, 1), (2, 2), (1, 2), (2, 1))
-        c01 = cof((1, 2), (2, 0), (1, 0), (2, 2))
-        c02 = cof((1, 0), (2, 1), (1, 1), (2, 0))
-        det = _polymul(m[0][0], c00) + _polymul(m[0][1], c01) + _polymul(m[0][2], c02)
-        adj = [[c00, cof((0, 2), (2, 1), (0, 1), (2, 2)), cof((0, 1), (1, 2), (0, 2), (1, 1))],
-               [c01, cof((0, 0), (2, 2), (0, 2), (2, 0)), cof((0, 2), (1, 0), (0, 0), (1, 2))],
-               [c02, cof((0, 1), (2, 0), (0, 0), (2, 1)), cof((0, 0), (1, 1), (0, 1), (1, 0))]]
+        # adj[i][j] = cofactor[j][i] = m[a] m[b] - m[c] m[d]: all 18 products in one grouped conv.
+        specs = [[((1, 1), (2, 2), (1, 2), (2, 1)), ((0, 2), (2, 1), (0, 1), (2, 2)), ((0, 1), (1, 2), (0, 2), (1, 1))],
+                 [((1, 2), (2, 0), (1, 0), (2, 2)), ((0, 0), (2, 2), (0, 2), (2, 0)), ((0, 2), (1, 0), (0, 0), (1, 2))],
+                 [((1, 0), (2, 1), (1, 1), (2, 0)), ((0, 1), (2, 0), (0, 0), (2, 1)), ((0, 0), (1, 1), (0, 1), (1, 0))]]
+        flat = [sp for row in specs for sp in row]
+        B = L.shape[0]
+        left = torch.cat([m[sp[k][0]][sp[k][1]] for k in (0, 2) for sp in flat])
+        right = torch.cat([m[sp[k][0]][sp[k][1]] for k in (1, 3) for sp in flat])
+        prod = _polymul(left, right)
+        prod = prod.reshape(2, 9, B, *prod.shape[-2:])
+        cofs = prod[0] - prod[1]  # (9, B, ., .)
+        adj = [[cofs[3 * i + j] for j in range(C)] for i in range(C)]
+        # det = m00 c00 + m01 c01 + m02 c02 (c0j = adj[j][0])
+        dp = _polymul(torch.cat([m[0][0], m[0][1], m[0][2]]), torch.cat([cofs[0], cofs[3], cofs[6]]))
+        dp = dp.reshape(3, B, *dp.shape[-2:])
+        det = dp[0] + dp[1] + dp[2]
     nd = det.shape[-1]
     return [[_pad_to(a, nd) for a in row] for row in adj], det
 
@@ -1541,7 +1563,7 @@ class SAREstimator(nn.Module):
                 inv = torch.diag_embed(1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2)
             else:  # Uᵀ Λ^{-1}: the components' filters
                 inv = _rotated_inverse(coef, support, bgrid, basis=rbasis)[0]
-            model = ((inv.real ** 2 + inv.imag ** 2) * sigma2.to(torch.float64)[:, None, :, None, None]).sum(2)
+            model = (_abs2(inv) * sigma2.to(torch.float64)[:, None, :, None, None]).sum(2)
             return model.reshape(B * C, bgrid[0], -1)
 
         if band:
@@ -1656,10 +1678,11 @@ def _inverse_power(coef: torch.Tensor, support: Support, size, poly: bool = True
             inv = torch.diag_embed(1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2)
             inv = _apply_radial(inv, _radial_matrix(radial, radial_basis, _radial_freq((H, W), coef.device)))
         else:  # M Λ^{-1} = U diag(sqrt g) (Uᵀ Λ^{-1}), Uᵀ folded into the adjugate's windows
-            amp = radial_gain(radial, _radial_freq((H, W), coef.device)).sqrt()[:, :, None]  # (B, C, 1, h, w)
+            amp = _radial_power(radial, _radial_freq((H, W), coef.device))[:, :, None]  # (B, C, 1, h, w)
             inv = _rotated_inverse(coef, support, (H, W), basis=radial_basis)[0].mul_(amp)
             if radial_basis is not None:
                 inv = _rotate(radial_basis.to(torch.float64), inv)
+            return _abs2(inv)
         return inv.real ** 2 + inv.imag ** 2
     C = support.planes
     if poly and not _is_diagonal(support) and C <= 3:

@@ -9,7 +9,7 @@ import math
 
 import torch
 
-__all__ = ["half_weights", "kl_basis", "kl_forward", "kl_inverse", "periodic_component"]
+__all__ = ["half_weights", "kl_basis", "kl_forward", "kl_inverse", "periodic_component", "periodic_spectrum"]
 
 
 def kl_basis(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -68,6 +68,20 @@ def periodic_component(x: torch.Tensor) -> torch.Tensor:
     True
     """
     u = x.to(torch.float64)
+    return u - torch.fft.irfft2(_smooth_spectrum(u), s=u.shape[-2:])
+
+
+def periodic_spectrum(x: torch.Tensor) -> torch.Tensor:
+    """``rfft2`` of :func:`periodic_component` ``(x)``, float64 → complex128 ``(..., H, W // 2 + 1)``.
+
+    The smooth part's spectrum is subtracted from that of ``x``: one forward FFT, no inverse.
+    """
+    u = x.to(torch.float64)
+    return torch.fft.rfft2(u) - _smooth_spectrum(u)
+
+
+def _smooth_spectrum(u: torch.Tensor) -> torch.Tensor:
+    """``rfft2`` of the smooth part of Moisan's decomposition of float64 ``u``."""
     h, w = u.shape[-2:]
     # The jump image v is zero but on the four borders (v[0] = a, v[-1] = -a, v[:, 0] = b,
     # v[:, -1] = -b), so its DFT is two outer products of 1-D DFTs: no 2-D forward FFT.
@@ -81,7 +95,7 @@ def periodic_component(x: torch.Tensor) -> torch.Tensor:
     denom[0, 0] = 1.0  # the DC of the smooth part is free: 0
     s_hat = v_hat / denom
     s_hat[..., 0, 0] = 0
-    return u - torch.fft.irfft2(s_hat, s=(h, w))
+    return s_hat
 
 
 def half_weights(W: int, device) -> torch.Tensor:
