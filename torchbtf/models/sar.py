@@ -39,7 +39,6 @@ from .base import (
     check_images,
     check_size,
     check_texture,
-    shrink_to_valid,
 )
 from .region import StationaryRegion, check_grid
 from .spectral import half_weights as _half_weights
@@ -1543,28 +1542,32 @@ class SAREstimator(nn.Module):
             cz, cr = comps(z), comps(z_raw)
             extra = cr.pow(2).mean((-2, -1)) - cz.pow(2).mean((-2, -1))  # the crop's smooth part
             tg = _ring_target(cz.reshape(B * C, 1, *z.shape[-2:]), BAND_SMOOTH_SHARE * extra.reshape(-1))
-            g = fit_radial_gain(_band_model(coef, sigma2), bgrid, target=tg).reshape(B, C, -1)
+            # Uᵀ Λ^{-1} (the components' filters) and its |.|² on the coarse grid: the same in every round.
+            if _is_diagonal(support):
+                lam = sar_transfer(coef, support, bgrid)
+                rot = None
+                a2 = _abs2(torch.diag_embed(1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2))
+            else:
+                rot = _rotated_inverse(coef, support, bgrid, basis=rbasis)[0]
+                a2 = _abs2(rot)
+
+            def band_model(sigma2):
+                return (a2 * sigma2.to(torch.float64)[:, None, :, None, None]).sum(2).reshape(B * C, bgrid[0], -1)
+
+            g = fit_radial_gain(band_model(sigma2), bgrid, target=tg).reshape(B, C, -1)
             # The per-plane calibration that follows moves the band powers (the model's colour
             # cross-covariances): alternate the two a few times on the coarse grid.
             for _ in range(BAND_ROUNDS if self.calibrate else 0):
-                pb = _inverse_power(coef, support, bgrid, radial=g, radial_basis=rbasis)
+                pb = _inverse_power(coef, support, bgrid, radial=g, radial_basis=rbasis, rotated=rot)
                 s2, e = calibrate_variance(coef, sigma2, support, bgrid, target, iters=0, radial=g, power=pb,
                                            radial_basis=rbasis)
                 if float(e.abs().max()) > 1e-6:
                     break
                 sigma2 = s2
-                g = fit_radial_gain(_band_model(coef, sigma2), bgrid, target=tg, start=g.reshape(B * C, -1)
+                g = fit_radial_gain(band_model(sigma2), bgrid, target=tg, start=g.reshape(B * C, -1)
                                     ).reshape(B, C, -1)
-            return g, _inverse_power(coef, support, grid, radial=g, radial_basis=rbasis)
-
-        def _band_model(coef, sigma2):
-            if _is_diagonal(support):
-                lam = sar_transfer(coef, support, bgrid)
-                inv = torch.diag_embed(1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2)
-            else:  # Uᵀ Λ^{-1}: the components' filters
-                inv = _rotated_inverse(coef, support, bgrid, basis=rbasis)[0]
-            model = (_abs2(inv) * sigma2.to(torch.float64)[:, None, :, None, None]).sum(2)
-            return model.reshape(B * C, bgrid[0], -1)
+            return g, _inverse_power(coef, support, grid, radial=g, radial_basis=rbasis,
+                                     rotated=rot if grid == bgrid else None)
 
         if band:
             radial, power = fit_band(coef, sigma2)
@@ -1573,29 +1576,34 @@ class SAREstimator(nn.Module):
             sigma2, err = calibrate_variance(coef, sigma2, support, grid, target, iters=0 if self.stabilize else 200,
                                              radial=radial, power=power, radial_basis=rbasis)
             failed = err.abs().amax(1) > 1e-6
-            for b in failed.nonzero().flatten().tolist():
+            fb = failed.nonzero().flatten()
+            if fb.numel() and not self.stabilize:
+                b = int(fb[0])
                 i = int(err[b].abs().argmax())
-                if not self.stabilize:
-                    raise UnstableModelError(
-                        f"image {b} plane {i}: the variance cannot be calibrated: the fitted filter's "
-                        f"coupling of the planes alone gives it {float(1 + err[b, i]):.3g}× its sample "
-                        "variance (a near-singular colour coupling, typical of band-limited input); "
-                        "pass stabilize=True to shrink the coefficients until it can")
-
+                raise UnstableModelError(
+                    f"image {b} plane {i}: the variance cannot be calibrated: the fitted filter's "
+                    f"coupling of the planes alone gives it {float(1 + err[b, i]):.3g}× its sample "
+                    "variance (a near-singular colour coupling, typical of band-limited input); "
+                    "pass stabilize=True to shrink the coefficients until it can")
+            if fb.numel():
+                # Each failed image's own bisection, all of them in one batch per step.
                 coarse = (min(grid[0], 64), min(grid[1], 64))
+                cf, tf = coef[fb], target[fb]
+                rf = None if radial is None else radial[fb]
+                uf = None if rbasis is None else rbasis[fb]
 
-                def feasible(c, b=b, g=coarse):  # a positive exact σ exists
-                    K = _implied_gain(coef[b:b + 1] * c, support, g, poly=False,
-                                      radial=None if radial is None else radial[b:b + 1],
-                                      radial_basis=None if rbasis is None else rbasis[b:b + 1])
-                    sol = torch.linalg.solve(K, target[b:b + 1].unsqueeze(-1)).squeeze(-1)
-                    return (sol / target[b:b + 1]).amin(1)
+                def feasible(c, g=coarse, r=slice(None)):  # a positive exact σ exists
+                    K = _implied_gain(cf[r] * c[:, None], support, g, poly=False,
+                                      radial=None if rf is None else rf[r], radial_basis=None if uf is None else uf[r])
+                    sol = torch.linalg.solve(K, tf[r].unsqueeze(-1)).squeeze(-1)
+                    return (sol / tf[r]).amin(1)
 
-                c = shrink_to_valid(feasible, 1e-3, steps=8)  # on a cheap 64² grid first
-                if float(feasible(c, g=grid)) < 1e-3:  # not enough on the fit grid: bisect there
-                    c = shrink_to_valid(lambda t, b=b: feasible(t, b, grid), 1e-3, steps=8)
-                shrink[b] = shrink[b] * c
-                coef[b] = coef[b] * c
+                c = _shrink_each(feasible, fb.numel(), 1e-3, 8, coef.device)  # on a cheap 64² grid first
+                redo = (feasible(c, grid) < 1e-3).nonzero().flatten()  # not enough on the fit grid: bisect there
+                if redo.numel():
+                    c[redo] = _shrink_each(lambda t: feasible(t, grid, redo), redo.numel(), 1e-3, 8, coef.device)
+                shrink[fb] = shrink[fb] * c
+                coef[fb] = coef[fb] * c[:, None].to(coef.dtype)
             if failed.any():
                 sigma2 = _residual_variance(coef, eqs, slices).clamp_min(1e-300)
                 s_ls, r_old = sigma2, radial
@@ -1624,6 +1632,22 @@ class SAREstimator(nn.Module):
 
     def extra_repr(self) -> str:
         return f"method={self.method!r}, spectral={self.spectral!r}, support={self.support!r}"
+
+
+def _shrink_each(measure, n: int, tol: float, steps: int, device=None) -> torch.Tensor:
+    """:func:`~torchbtf.models.base.shrink_to_valid` for ``n`` independent entries at once.
+
+    ``measure(c)`` maps factors ``c (n,)`` to the entries' validity measures ``(n,)``; each
+    entry's result is that of its own bisection (``1`` where ``measure(1) >= tol``).
+    """
+    one = torch.ones(n, dtype=torch.float64, device=device)
+    whole = measure(one) >= tol
+    lo, hi = torch.zeros_like(one), one.clone()
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        ok = measure(mid) >= tol
+        lo, hi = torch.where(ok, mid, lo), torch.where(ok, hi, mid)
+    return torch.where(whole, one, lo)
 
 
 def _variance_ratio(coef: torch.Tensor, sigma2: torch.Tensor, support: Support, size, sample_var: torch.Tensor
@@ -1666,10 +1690,13 @@ def _implied_gain(coef: torch.Tensor, support: Support, size, poly: bool = True,
 
 
 def _inverse_power(coef: torch.Tensor, support: Support, size, poly: bool = True,
-                   radial: torch.Tensor | None = None, radial_basis: torch.Tensor | None = None) -> torch.Tensor:
+                   radial: torch.Tensor | None = None, radial_basis: torch.Tensor | None = None,
+                   rotated: torch.Tensor | None = None) -> torch.Tensor:
     """``|(M_t Λ_t^{-1})_{ij}|²`` on the rfft half grid of ``size``: float64 ``(B, C, C, H, W // 2 + 1)``.
 
     ``M``: the radial factor of ``radial``/``radial_basis`` (:class:`SARParams`); identity if None.
+    ``rotated``: ``Uᵀ Λ^{-1}`` of :func:`_rotated_inverse` on this grid, already computed (a
+    non-diagonal support with ``radial``).
     """
     H, W = size
     if radial is not None:
@@ -1679,7 +1706,8 @@ def _inverse_power(coef: torch.Tensor, support: Support, size, poly: bool = True
             inv = _apply_radial(inv, _radial_matrix(radial, radial_basis, _radial_freq((H, W), coef.device)))
         else:  # M Λ^{-1} = U diag(sqrt g) (Uᵀ Λ^{-1}), Uᵀ folded into the adjugate's windows
             amp = _radial_power(radial, _radial_freq((H, W), coef.device))[:, :, None]  # (B, C, 1, h, w)
-            inv = _rotated_inverse(coef, support, (H, W), basis=radial_basis)[0].mul_(amp)
+            inv = _rotated_inverse(coef, support, (H, W), basis=radial_basis)[0] if rotated is None else rotated
+            inv = inv * amp
             if radial_basis is not None:
                 inv = _rotate(radial_basis.to(torch.float64), inv)
             return _abs2(inv)
