@@ -235,7 +235,7 @@ def correlations(y: torch.Tensor, support: Support, method: str = "auto") -> tup
 
     Returns a dense ``(B, C, C, 2R + 1, 2R + 1)`` float64 tensor indexed by ``u + R`` (only
     the lags the support needs are filled on the direct path) and ``R``.
-    ``method``: ``"direct"`` (shifted products), ``"fft"`` or ``"auto"`` (direct for few lags).
+    ``method``: ``"direct"`` (shifted products), ``"fft"`` or ``"auto"`` (direct for at most 20 half-plane lags).
 
     Shape:
         y: zero-mean ``(B, C, H, W)``.
@@ -244,14 +244,26 @@ def correlations(y: torch.Tensor, support: Support, method: str = "auto") -> tup
     lags, R = _lag_window(support)
     half = [u for u in lags if u[0] > 0 or (u[0] == 0 and u[1] >= 0)]
     if method == "auto":
-        method = "direct" if len(half) <= 12 else "fft"
+        # measured crossover (1 thread, 64² to 256², 3 planes): about 20 half-plane lags
+        method = "direct" if len(half) <= 20 else "fft"
     n = 2 * R + 1
     if method == "fft":
-        f = torch.fft.rfft2(y)
-        cc = torch.fft.irfft2(f.conj().unsqueeze(2) * f.unsqueeze(1), s=(H, W)) / (H * W)
         idx1 = torch.arange(-R, R + 1, device=y.device) % H
         idx2 = torch.arange(-R, R + 1, device=y.device) % W
-        return cc[..., idx1[:, None], idx2[None, :]], R
+        # Pairs j <= k only (C_kj(u) = C_jk(-u)), a few images at a time (the cross spectra of a
+        # whole batch at 256² are ~100 MB: out of cache, several times slower per image).
+        pairs = [(j, k) for j in range(C) for k in range(j, C)]
+        jj = torch.tensor([j for j, _ in pairs], device=y.device)
+        kk = torch.tensor([k for _, k in pairs], device=y.device)
+        out = y.new_empty(B, C, C, n, n)
+        step = max(1, (16 << 20) // (16 * len(pairs) * H * (W // 2 + 1)))
+        for b0 in range(0, B, step):
+            f = torch.fft.rfft2(y[b0:b0 + step])
+            cc = torch.fft.irfft2(f[:, jj].conj() * f[:, kk], s=(H, W)) / (H * W)
+            win = cc[..., idx1[:, None], idx2[None, :]]  # (b, P, n, n)
+            out[b0:b0 + step, jj, kk] = win
+            out[b0:b0 + step, kk, jj] = win.flip(-1, -2)
+        return out, R
     if method != "direct":
         raise ValueError(f"correlation method must be 'auto', 'direct' or 'fft', got {method!r}")
     # Direct path without one copy per lag: lay y out in a (H + 2R) x (W + 2R) frame twice,
