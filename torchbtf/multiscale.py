@@ -151,18 +151,24 @@ def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False
 
     rad = getattr(p, "radial", None)
     U = None if rad is None else p.radial_basis
+    f = _radial_frequency(size, grid)
+
+    def finish(F, det, rows):
+        if rad is not None:  # the level's band-limit factor, at its own frequency d f
+            F.mul_(_radial_power(rad, d * f[rows])[:, :, None])
+            if U is not None:
+                F = _rotate(U.to(torch.float64), F)
+        if p.basis is not None:
+            F = _rotate(p.basis.to(torch.float64), F)
+        return _abs2(F).sum((1, 2)) if trace else F
+
     # F = B M Λ^{-1} Σ^{1/2}, M = U diag(sqrt g) Uᵀ: Uᵀ and Σ^{1/2} folded into the adjugate's
-    # windows (sar._rotated_inverse), then one row scaling and real C × C products.
-    F, _ = _rotated_inverse(p.coef, p.support, size, basis=U, scale=p.sigma2.to(torch.float64).sqrt(),
-                            dilation=d, grid=grid)
-    if rad is not None:  # the level's band-limit factor, at its own frequency d f
-        F.mul_(_radial_power(rad, d * _radial_frequency(size, grid))[:, :, None])
-        if U is not None:
-            F = _rotate(U.to(torch.float64), F)
-    if p.basis is not None:
-        F = _rotate(p.basis.to(torch.float64), F)
+    # windows (sar._rotated_inverse), then one row scaling and real C × C products; the trace in
+    # cache-sized blocks of rows.
+    args = (p.coef, p.support, size, U, p.sigma2.to(torch.float64).sqrt(), d, grid)
     if trace:
-        return _abs2(F).sum((1, 2))
+        return _rotated_inverse(*args, reduce=finish)
+    F = finish(*_rotated_inverse(*args), slice(None))
     return torch.einsum("bikhw,bjkhw->bijhw", F, F.conj())
 
 

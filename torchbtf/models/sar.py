@@ -433,8 +433,8 @@ def _apply_radial(F: torch.Tensor, R) -> torch.Tensor:
 
 
 def _rotated_inverse(coef: torch.Tensor, support: Support, size: tuple[int, int], basis: torch.Tensor | None = None,
-                     scale: torch.Tensor | None = None, dilation: int = 1, grid=None
-                     ) -> tuple[torch.Tensor, torch.Tensor]:
+                     scale: torch.Tensor | None = None, dilation: int = 1, grid=None, reduce=None,
+                     block_bytes: int = 4 << 20):
     """``Uᵀ Λ^{-1} diag(scale)`` at ``dilation`` times the frequencies of the rfft half grid of ``size``.
 
     ``grid``: row and column indices of that half grid (default: all of it); ``basis`` ``U``
@@ -443,6 +443,10 @@ def _rotated_inverse(coef: torch.Tensor, support: Support, size: tuple[int, int]
     with ``Uᵀ`` and ``scale`` folded into their small coefficient windows, evaluated by two
     matmuls each (as :func:`sar_filter`): no elementwise 3 × 3 algebra on the grid.
     Returns complex128 ``(B, C, C, h, w)`` and ``det Λ (B, h, w)``.
+
+    ``reduce(values, det, rows)``: evaluate in blocks of grid rows (``rows``: a slice of them,
+    about ``block_bytes`` of values each, so the work stays in cache) and return the blocks'
+    results concatenated along dim -2 instead.
     """
     H, W = size
     dev = coef.device
@@ -466,19 +470,32 @@ def _rotated_inverse(coef: torch.Tensor, support: Support, size: tuple[int, int]
         if basis is not None:
             P = _rotate(basis.to(torch.float64), P, transpose=True)
         e1, e2 = phases(n // 2, t1, H), phases(n // 2, t2, W)
-        det = _evaluate(det_poly, e1, e2)
-        vals = _evaluate(P.reshape(B * C * C, n, n), e1, e2).reshape(B, C, C, t1.numel(), t2.numel())
-        vals.mul_((1 / det)[:, None, None])
-        return vals, det
-    K, R = _coef_kernel(coef.to(torch.float64), support)
-    n = 2 * R + 1
-    e1, e2 = phases(R, t1, H), phases(R, t2, W)
-    lam = -(e1.T @ (K.to(torch.complex128).reshape(B * C * C, n, n) @ e2)).reshape(B, C, C, t1.numel(), t2.numel())
-    lam.diagonal(dim1=1, dim2=2).add_(1)
-    inv, det = _inverse(lam, None if scale is None else scale.to(torch.float64))
-    if basis is not None:
-        inv = _rotate(basis.to(torch.float64), inv, transpose=True)
-    return inv, det
+        P = P.reshape(B * C * C, n, n).to(torch.complex128) @ e2  # the column transform: once for all rows
+        dp = det_poly.to(torch.complex128) @ e2
+
+        def block(e1):
+            det = e1.transpose(0, 1) @ dp
+            vals = (e1.transpose(0, 1) @ P).reshape(B, C, C, e1.shape[1], t2.numel())
+            return vals.mul_((1 / det)[:, None, None]), det
+    else:
+        K, R = _coef_kernel(coef.to(torch.float64), support)
+        n = 2 * R + 1
+        e1, e2 = phases(R, t1, H), phases(R, t2, W)
+        Ke = K.to(torch.complex128).reshape(B * C * C, n, n) @ e2
+
+        def block(e1):
+            lam = -(e1.T @ Ke).reshape(B, C, C, e1.shape[1], t2.numel())
+            lam.diagonal(dim1=1, dim2=2).add_(1)
+            inv, det = _inverse(lam, None if scale is None else scale.to(torch.float64))
+            if basis is not None:
+                inv = _rotate(basis.to(torch.float64), inv, transpose=True)
+            return inv, det
+
+    if reduce is None:
+        return block(e1)
+    step = max(1, block_bytes // (16 * B * C * C * t2.numel()))
+    return torch.cat([reduce(*block(e1[:, r0:r0 + step]), slice(r0, min(r0 + step, t1.numel())))
+                      for r0 in range(0, t1.numel(), step)], dim=-2)
 
 
 def _ring_index(f: torch.Tensor, W: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -1718,11 +1735,14 @@ def _inverse_power(coef: torch.Tensor, support: Support, size, poly: bool = True
             inv = _apply_radial(inv, _radial_matrix(radial, radial_basis, _radial_freq((H, W), coef.device)))
         else:  # M Λ^{-1} = U diag(sqrt g) (Uᵀ Λ^{-1}), Uᵀ folded into the adjugate's windows
             amp = _radial_power(radial, _radial_freq((H, W), coef.device))[:, :, None]  # (B, C, 1, h, w)
-            inv = _rotated_inverse(coef, support, (H, W), basis=radial_basis)[0] if rotated is None else rotated
-            inv = inv * amp
-            if radial_basis is not None:
-                inv = _rotate(radial_basis.to(torch.float64), inv)
-            return _abs2(inv)
+
+            def finish(inv, det=None, rows=slice(None)):
+                inv = inv * amp[..., rows, :]
+                return _abs2(inv if radial_basis is None else _rotate(radial_basis.to(torch.float64), inv))
+
+            if rotated is not None:
+                return finish(rotated)
+            return _rotated_inverse(coef, support, (H, W), basis=radial_basis, reduce=finish)
         return inv.real ** 2 + inv.imag ** 2
     C = support.planes
     if poly and not _is_diagonal(support) and C <= 3:
