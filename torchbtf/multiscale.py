@@ -223,9 +223,10 @@ def _level_densities(levels, size: tuple[int, int], grid, trace: bool = False, d
     return out
 
 
-def _weights(n_levels: int, size: tuple[int, int], crossover: torch.Tensor, grid) -> list[torch.Tensor]:
-    """The partition of unity ``ρ_k (B, h, w)`` at the grid frequencies, finest level first."""
-    f = _radial_frequency(size, grid)
+def _weights(n_levels: int, size: tuple[int, int], crossover: torch.Tensor, grid, f: torch.Tensor | None = None
+             ) -> list[torch.Tensor]:
+    """The partition of unity ``ρ_k (B, h, w)`` at the grid frequencies (or at radial frequencies ``f``), finest first."""
+    f = _radial_frequency(size, grid) if f is None else f
     rest = torch.ones(crossover.shape[0], *f.shape, dtype=torch.float64, device=f.device)
     out = []
     for k in range(n_levels):
@@ -334,21 +335,33 @@ def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = 
     rings = [((f > 0.5 * j / 16) & (f <= 0.5 * (j + 1) / 16)) for j in range(16)]
     rings = torch.stack([m for m in rings if bool(m.any())]).to(torch.float64) * wcol  # (nb, H, Wr)
     octaves = _octave_masks((H, W), grid)
+    # Weights, gains and masks depend on the frequency only through |f|: every power is first
+    # averaged over the frequencies of one |f| (the masks summed), a few times fewer values.
+    f, inv = torch.unique(f.flatten(), return_inverse=True)
+    f = f[None]  # (1, R): a "grid" of the distinct |f|
+    wsum = f.new_zeros(f.shape).index_add_(-1, inv, wcol.expand(H, -1).flatten()[None])
 
-    def radial(Q, masks):  # (B, H, Wr) -> (B, n) mean power per mask
+    def by_radius(Q, mean=True):  # (..., H, Wr) -> (..., 1, R)
+        out = Q.new_zeros(*Q.shape[:-2], *f.shape).index_add_(-1, inv, (Q * wcol if mean else Q).flatten(-2)[..., None, :])
+        return out / wsum if mean else out
+
+    rings, octaves = by_radius(rings, False), by_radius(octaves, False)
+
+    def radial(Q, masks):  # (B, 1, R) -> (B, n) mean power per mask
         return torch.einsum("bhw,nhw->bn", Q, masks) / masks.sum((-2, -1))
 
     def db(v):
         return 10 * torch.log10(v.clamp_min(1e-30))
 
+    P = by_radius(P)
     target, target_oct = db(radial(P, rings)), radial(P, octaves)
-    dens = _level_densities(levels, (H, W), grid, trace=True)
+    dens = [by_radius(d) for d in _level_densities(levels, (H, W), grid, trace=True)]
     best = torch.full((B,), math.inf, dtype=torch.float64, device=dev)
     choice = torch.zeros(B, dtype=torch.float64, device=dev)
     gains = torch.zeros(B, octaves.shape[0], dtype=torch.float64, device=dev)
     interp = _gain_interp(f, octaves.shape[0])
     for c in torch.as_tensor(candidates, dtype=torch.float64, device=dev):
-        rho = _weights(len(levels), (H, W), c.expand(B), grid)
+        rho = _weights(len(levels), (H, W), c.expand(B), grid, f)
         model = sum(r * d for r, d in zip(rho, dens))
         g = torch.zeros_like(gains)
         if calibrate:
