@@ -160,16 +160,12 @@ def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False
                 F = _rotate(U.to(torch.float64), F)
         if p.basis is not None:
             F = _rotate(p.basis.to(torch.float64), F)
-        return _abs2(F).sum((1, 2)) if trace else F
+        return _abs2(F).sum((1, 2)) if trace else (F[:, :, None] * F[:, None].conj()).sum(3)  # F F^H
 
     # F = B M Λ^{-1} Σ^{1/2}, M = U diag(sqrt g) Uᵀ: Uᵀ and Σ^{1/2} folded into the adjugate's
-    # windows (sar._rotated_inverse), then one row scaling and real C × C products; the trace in
+    # windows (sar._rotated_inverse), then one row scaling and real C × C products, in
     # cache-sized blocks of rows.
-    args = (p.coef, p.support, size, U, p.sigma2.to(torch.float64).sqrt(), d, grid)
-    if trace:
-        return _rotated_inverse(*args, reduce=finish)
-    F = finish(*_rotated_inverse(*args), slice(None))
-    return torch.einsum("bikhw,bjkhw->bijhw", F, F.conj())
+    return _rotated_inverse(p.coef, p.support, size, U, p.sigma2.to(torch.float64).sqrt(), d, grid, reduce=finish)
 
 
 def _binomial_gain(size: tuple[int, int], d: int, grid) -> torch.Tensor:
