@@ -532,6 +532,32 @@ def _ring_target(z: torch.Tensor, extra: torch.Tensor | None = None) -> tuple[to
     return target, wt
 
 
+_RADIAL_SETUP: dict = {}
+
+
+def _radial_fit_setup(size: tuple[int, int], device):
+    """Per model grid (cached): the index of each half-grid frequency's distinct ``|f|``, the
+    column weights, the ring means over the distinct ``|f|`` as a matrix ``(K, R)``, the gain
+    interpolation to them ``(K, R)`` and the rings' weights ``(K,)``."""
+    key = (size, str(device))
+    if key not in _RADIAL_SETUP:
+        if len(_RADIAL_SETUP) > 32:
+            _RADIAL_SETUP.clear()
+        f = _radial_freq(size, device)
+        mi, mw = _ring_index(f, size[1])
+        fu, inv = torch.unique(f.flatten(), return_inverse=True)
+        ri = mi.flatten().new_empty(fu.numel()).scatter_(0, inv, mi.flatten())  # (one ring per |f|)
+        K = len(RADIAL_NODES)
+        msum = torch.zeros(K, dtype=torch.float64, device=device).index_add_(0, mi.flatten().clamp_min(0),
+                                                                           mw.flatten() * (mi.flatten() >= 0))
+        A = torch.zeros(K, fu.numel(), dtype=torch.float64, device=device)
+        ok = ri >= 0
+        A[ri[ok], ok.nonzero().flatten()] = 1.0
+        A = A / msum.clamp_min(1e-300)[:, None]
+        _RADIAL_SETUP[key] = (inv, mw.flatten(), A, _radial_interp(fu), msum)
+    return _RADIAL_SETUP[key]
+
+
 def fit_radial_gain(model: torch.Tensor, model_size: tuple[int, int], z: torch.Tensor | None = None,
                     iters: int = 8, start: torch.Tensor | None = None, extra: torch.Tensor | None = None,
                     target: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
@@ -549,16 +575,10 @@ def fit_radial_gain(model: torch.Tensor, model_size: tuple[int, int], z: torch.T
     """
     tgt, wt = _ring_target(z, extra) if target is None else target
     K = len(RADIAL_NODES)
-    f = _radial_freq(model_size, model.device)
-    mi, mw = _ring_index(f, model_size[1])
-    # Ring means as one matmul; the interpolation's indices once.
-    A = torch.zeros(K, f.numel(), dtype=torch.float64, device=model.device)
-    ok = (mi >= 0).flatten()
-    A[mi.flatten()[ok], ok.nonzero().flatten()] = mw.flatten()[ok]
-    msum = A.sum(1)
-    A = A / msum.clamp_min(1e-300)[:, None]
-    interp = _radial_interp(f)
-    mod = model.reshape(model.shape[0], -1).to(torch.float64)
+    inv, mw, A, interp, msum = _radial_fit_setup(tuple(model_size), model.device)
+    # The gain depends on |f| only: the model's weighted power summed over each distinct |f| first.
+    mod = model.reshape(model.shape[0], -1).to(torch.float64) * mw
+    mod = mod.new_zeros(mod.shape[0], A.shape[1]).index_add_(1, inv, mod)
     valid = (wt > 0) & (msum > 0)
     g = mod.new_zeros(mod.shape[0], K) if start is None else start.to(torch.float64).clone()
     tdb = 10 * torch.log10(tgt.clamp_min(1e-300))
