@@ -215,7 +215,7 @@ def _level_densities(levels, size: tuple[int, int], grid, trace: bool = False, d
         d = dilation * 2 ** k
         gain = _binomial_gain(size, d, grid)
         g = torch.where(gain > 1e-12, d * d / gain.clamp_min(1e-12), torch.zeros_like(gain))
-        out.append(g * _dilated_density(p, size, d, grid, trace))
+        out.append(_dilated_density(p, size, d, grid, trace).mul_(g))
     return out
 
 
@@ -257,9 +257,10 @@ def coherent_spectral_density(levels, size, crossover, gains: torch.Tensor | Non
 
 
 def _blend(levels, size, crossover: torch.Tensor, grid) -> torch.Tensor:
-    S = 0
+    S = None
     for rho, Sk in zip(_weights(len(levels), size, crossover, grid), _level_densities(levels, size, grid)):
-        S = S + rho[:, None, None] * Sk
+        Sk.mul_(rho[:, None, None])  # in place: these are B·C²·H·Wr complex values
+        S = Sk if S is None else S.add_(Sk)
     return S
 
 

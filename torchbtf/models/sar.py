@@ -1587,10 +1587,14 @@ class SAREstimator(nn.Module):
 
         bgrid = (min(grid[0], BAND_GRID), min(grid[1], BAND_GRID))  # ring powers: a coarse grid does
 
+        ring_target: list = []  # of the training planes: the same for every call
+
         def fit_band(coef, sigma2):
-            cz, cr = comps(z), comps(z_raw)
-            extra = cr.pow(2).mean((-2, -1)) - cz.pow(2).mean((-2, -1))  # the crop's smooth part
-            tg = _ring_target(cz.reshape(B * C, 1, *z.shape[-2:]), BAND_SMOOTH_SHARE * extra.reshape(-1))
+            if not ring_target:
+                cz, cr = comps(z), comps(z_raw)
+                extra = cr.pow(2).mean((-2, -1)) - cz.pow(2).mean((-2, -1))  # the crop's smooth part
+                ring_target.append(_ring_target(cz.reshape(B * C, 1, *z.shape[-2:]), BAND_SMOOTH_SHARE * extra.reshape(-1)))
+            tg = ring_target[0]
             # Uᵀ Λ^{-1} (the components' filters) and its |.|² on the coarse grid: the same in every round.
             if _is_diagonal(support):
                 lam = sar_transfer(coef, support, bgrid)
