@@ -228,3 +228,19 @@ def test_calibrated_octave_power_of_a_real_colour_texture():
     off = _octaves(_mean_periodogram(plain, plain.fit(x), n, 4), n) - ex
     assert float(got.abs().max()) < 1.0, got
     assert float(off.abs().max()) > 2.0, off
+
+
+def test_diagonal_and_trace_densities_are_those_of_the_full_density():
+    """The cheap paths (diagonal only, trace only) against the full blended C × C density."""
+    from torchbtf.multiscale import _grid, _level_densities
+
+    x = builtin_texture(size=48).repeat(2, 1, 1, 1)
+    x[1] = x[1].flip(-1).roll(7, -2)
+    p = MultiscaleModel(levels=3, stabilize=True).fit(x)
+    S = coherent_spectral_density(p.levels, (40, 36), p.crossover, p.gains)
+    D = coherent_spectral_density(p.levels, (40, 36), p.crossover, p.gains, diagonal=True)
+    assert D.shape == (2, 3, 40, 19) and not D.is_complex()
+    assert torch.allclose(D, torch.diagonal(S, dim1=1, dim2=2).real.permute(0, 3, 1, 2), rtol=1e-10, atol=0)
+    grid = _grid((40, 36), torch.device("cpu"))
+    for full, tr in zip(_level_densities(p.levels, (40, 36), grid), _level_densities(p.levels, (40, 36), grid, trace=True)):
+        assert torch.allclose(tr, torch.diagonal(full, dim1=1, dim2=2).real.sum(-1), rtol=1e-10, atol=0)

@@ -139,13 +139,14 @@ def _grid(size: tuple[int, int], device, fmax: float | None = None) -> tuple[tor
     return t1, t2
 
 
-def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False) -> torch.Tensor:
+def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False, diagonal: bool = False
+                     ) -> torch.Tensor:
     """``S(d ω)`` of SAR params ``p`` at the grid frequencies of ``size``: complex128 ``(B, C, C, h, w)``.
 
     ``S = Λ^{-1} Σ Λ^{-H}`` (rotated by the KL basis for ``pca2d``) evaluated at the frequencies
     of the ``size`` lattice multiplied by ``d``: the level's density seen from a lattice ``d``
     times finer. Exact for any size (no resampling of a coarse grid). ``trace``: only the real
-    trace ``(B, h, w)``.
+    trace ``(B, h, w)``; ``diagonal``: only the real diagonal ``(B, C, h, w)``.
     """
     from .models.sar import _abs2, _radial_power, _rotate, _rotated_inverse
 
@@ -160,7 +161,9 @@ def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False
                 F = _rotate(U.to(torch.float64), F)
         if p.basis is not None:
             F = _rotate(p.basis.to(torch.float64), F)
-        return _abs2(F).sum((1, 2)) if trace else (F[:, :, None] * F[:, None].conj()).sum(3)  # F F^H
+        if trace or diagonal:
+            return _abs2(F).sum((1, 2) if trace else 2)
+        return (F[:, :, None] * F[:, None].conj()).sum(3)  # F F^H
 
     # F = B M Λ^{-1} Σ^{1/2}, M = U diag(sqrt g) Uᵀ: Uᵀ and Σ^{1/2} folded into the adjugate's
     # windows (sar._rotated_inverse), then one row scaling and real C × C products, in
@@ -203,11 +206,12 @@ def _ramp(f: torch.Tensor, crossover: torch.Tensor) -> torch.Tensor:
     return torch.where(c > 0, u * u * (3 - 2 * u), torch.ones_like(u))
 
 
-def _level_densities(levels, size: tuple[int, int], grid, trace: bool = False, dilation: int = 1
-                     ) -> list[torch.Tensor]:
+def _level_densities(levels, size: tuple[int, int], grid, trace: bool = False, dilation: int = 1,
+                     diagonal: bool = False) -> list[torch.Tensor]:
     """Each level's estimate ``d² S_k(d ω) / |T_k(ω)|²`` of the texture's density (``d = 2^k``).
 
-    ``(B, C, C, H, Wr)`` complex128, or its real trace ``(B, H, Wr)`` with ``trace``. Where the
+    ``(B, C, C, H, Wr)`` complex128, its real trace ``(B, H, Wr)`` with ``trace`` or its real
+    diagonal ``(B, C, H, Wr)`` with ``diagonal``. Where the
     blur cascade is below 1e-12 (near Nyquist, never weighted) the estimate is 0.
     """
     out = []
@@ -215,7 +219,7 @@ def _level_densities(levels, size: tuple[int, int], grid, trace: bool = False, d
         d = dilation * 2 ** k
         gain = _binomial_gain(size, d, grid)
         g = torch.where(gain > 1e-12, d * d / gain.clamp_min(1e-12), torch.zeros_like(gain))
-        out.append(_dilated_density(p, size, d, grid, trace).mul_(g))
+        out.append(_dilated_density(p, size, d, grid, trace, diagonal).mul_(g))
     return out
 
 
@@ -232,8 +236,8 @@ def _weights(n_levels: int, size: tuple[int, int], crossover: torch.Tensor, grid
     return out
 
 
-def coherent_spectral_density(levels, size, crossover, gains: torch.Tensor | None = None, dilation: int = 1
-                              ) -> torch.Tensor:
+def coherent_spectral_density(levels, size, crossover, gains: torch.Tensor | None = None, dilation: int = 1,
+                              diagonal: bool = False) -> torch.Tensor:
     """The blended spectral density of Gaussian-level SAR params (finest first) at ``size``.
 
     ``Σ_k ρ_k(ω) d_k² S_k(d_k ω) / |T_k(ω)|²`` with ``d_k = 2^k`` and the partition of unity
@@ -244,22 +248,25 @@ def coherent_spectral_density(levels, size, crossover, gains: torch.Tensor | Non
     frequency of the finest level's lattice, for a lattice ``dilation`` times coarser).
 
     Shape:
-        ``crossover (B,)`` (or a float); returns ``(B, C, C, H, W // 2 + 1)`` complex128.
+        ``crossover (B,)`` (or a float); returns ``(B, C, C, H, W // 2 + 1)`` complex128 (with
+        ``diagonal``: only the real diagonal ``(B, C, H, W // 2 + 1)``, a quarter of the work).
     """
     h, w = check_size(size)
     B = levels[0].batch_size
     c = torch.as_tensor(crossover, dtype=torch.float64, device=levels[0].coef.device).expand(B)
     grid = _grid((h, w), c.device)
-    S = _blend(levels, (h, w), c, grid)
+    S = _blend(levels, (h, w), c, grid, diagonal)
     if gains is not None:
-        S = S * octave_gain(gains.to(S.device), _radial_frequency((h, w), grid) / dilation)[:, None, None]
+        g = octave_gain(gains.to(S.device), _radial_frequency((h, w), grid) / dilation)
+        S = S * (g[:, None] if diagonal else g[:, None, None])
     return S
 
 
-def _blend(levels, size, crossover: torch.Tensor, grid) -> torch.Tensor:
+def _blend(levels, size, crossover: torch.Tensor, grid, diagonal: bool = False) -> torch.Tensor:
     S = None
-    for rho, Sk in zip(_weights(len(levels), size, crossover, grid), _level_densities(levels, size, grid)):
-        Sk.mul_(rho[:, None, None])  # in place: these are B·C²·H·Wr complex values
+    for rho, Sk in zip(_weights(len(levels), size, crossover, grid),
+                       _level_densities(levels, size, grid, diagonal=diagonal)):
+        Sk.mul_(rho[:, None] if diagonal else rho[:, None, None])  # in place: B·C²·H·Wr complex values
         S = Sk if S is None else S.add_(Sk)
     return S
 
