@@ -146,41 +146,36 @@ def _grid(size: tuple[int, int], device, fmax: float | None = None) -> tuple[tor
     return t1, t2
 
 
-def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False) -> torch.Tensor:
+def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False, diagonal: bool = False
+                     ) -> torch.Tensor:
     """``S(d ω)`` of SAR params ``p`` at the grid frequencies of ``size``: complex128 ``(B, C, C, h, w)``.
 
     ``S = Λ^{-1} Σ Λ^{-H}`` (rotated by the KL basis for ``pca2d``) evaluated at the frequencies
     of the ``size`` lattice multiplied by ``d``: the level's density seen from a lattice ``d``
     times finer. Exact for any size (no resampling of a coarse grid). ``trace``: only the real
-    trace ``(B, h, w)``.
+    trace ``(B, h, w)``; ``diagonal``: only the real diagonal ``(B, C, h, w)``.
     """
-    from .models.sar import _inverse  # closed-form C <= 3 inverse of the SAR synthesis
+    from .models.sar import _abs2, _radial_power, _rotate, _rotated_inverse
 
-    H, W = size
-    B, C = p.sigma2.shape
-    R = max(p.support.radius, 0)
-    n = 2 * R + 1
-    dev = p.coef.device
-    K = torch.zeros(B, C * C * n * n, dtype=torch.float64, device=dev)
-    idx = [((i * C + j) * n + s[0] + R) * n + s[1] + R for i, j, s in p.support.terms]
-    K[:, idx] = p.coef.to(torch.float64)
-    K = K.reshape(B, C, C, n, n)
-    s = torch.arange(-R, R + 1, dtype=torch.float64, device=dev)
-    t1, t2 = (t.to(torch.float64) for t in grid)
-    e1 = torch.exp(1j * 2 * math.pi * d * s[:, None] * t1[None] / H)  # (n, h)
-    e2 = torch.exp(1j * 2 * math.pi * d * s[:, None] * t2[None] / W)  # (n, w)
-    lam = -(e1.T @ (K.to(torch.complex128).reshape(B * C * C, n, n) @ e2)).reshape(B, C, C, t1.numel(), t2.numel())
-    lam.diagonal(dim1=1, dim2=2).add_(1)
-    F, _ = _inverse(lam, p.sigma2.to(torch.float64).sqrt())  # Λ^{-1} Σ^{1/2}
-    if getattr(p, "radial", None) is not None:  # the level's band-limit factor, at its own frequency d f
-        from .models.sar import _apply_radial, _radial_matrix
+    rad = getattr(p, "radial", None)
+    U = None if rad is None else p.radial_basis
+    f = _radial_frequency(size, grid)
 
-        F = _apply_radial(F, _radial_matrix(p.radial, p.radial_basis, d * _radial_frequency(size, grid)))
-    if p.basis is not None:
-        F = torch.einsum("bik,bkjhw->bijhw", p.basis.to(torch.complex128), F)
-    if trace:
-        return (F.real ** 2 + F.imag ** 2).sum((1, 2))
-    return torch.einsum("bikhw,bjkhw->bijhw", F, F.conj())
+    def finish(F, det, rows):
+        if rad is not None:  # the level's band-limit factor, at its own frequency d f
+            F.mul_(_radial_power(rad, d * f[rows])[:, :, None])
+            if U is not None:
+                F = _rotate(U.to(torch.float64), F)
+        if p.basis is not None:
+            F = _rotate(p.basis.to(torch.float64), F)
+        if trace or diagonal:
+            return _abs2(F).sum((1, 2) if trace else 2)
+        return (F[:, :, None] * F[:, None].conj()).sum(3)  # F F^H
+
+    # F = B M Λ^{-1} Σ^{1/2}, M = U diag(sqrt g) Uᵀ: Uᵀ and Σ^{1/2} folded into the adjugate's
+    # windows (sar._rotated_inverse), then one row scaling and real C × C products, in
+    # cache-sized blocks of rows.
+    return _rotated_inverse(p.coef, p.support, size, U, p.sigma2.to(torch.float64).sqrt(), d, grid, reduce=finish)
 
 
 def _binomial_gain(size: tuple[int, int], d: int, grid) -> torch.Tensor:
@@ -218,11 +213,12 @@ def _ramp(f: torch.Tensor, crossover: torch.Tensor) -> torch.Tensor:
     return torch.where(c > 0, u * u * (3 - 2 * u), torch.ones_like(u))
 
 
-def _level_densities(levels, size: tuple[int, int], grid, trace: bool = False, dilation: int = 1
-                     ) -> list[torch.Tensor]:
+def _level_densities(levels, size: tuple[int, int], grid, trace: bool = False, dilation: int = 1,
+                     diagonal: bool = False) -> list[torch.Tensor]:
     """Each level's estimate ``d² S_k(d ω) / |T_k(ω)|²`` of the texture's density (``d = 2^k``).
 
-    ``(B, C, C, H, Wr)`` complex128, or its real trace ``(B, H, Wr)`` with ``trace``. Where the
+    ``(B, C, C, H, Wr)`` complex128, its real trace ``(B, H, Wr)`` with ``trace`` or its real
+    diagonal ``(B, C, H, Wr)`` with ``diagonal``. Where the
     blur cascade is below 1e-12 (near Nyquist, never weighted) the estimate is 0.
     """
     out = []
@@ -230,13 +226,14 @@ def _level_densities(levels, size: tuple[int, int], grid, trace: bool = False, d
         d = dilation * 2 ** k
         gain = _binomial_gain(size, d, grid)
         g = torch.where(gain > 1e-12, d * d / gain.clamp_min(1e-12), torch.zeros_like(gain))
-        out.append(g * _dilated_density(p, size, d, grid, trace))
+        out.append(_dilated_density(p, size, d, grid, trace, diagonal).mul_(g))
     return out
 
 
-def _weights(n_levels: int, size: tuple[int, int], crossover: torch.Tensor, grid) -> list[torch.Tensor]:
-    """The partition of unity ``ρ_k (B, h, w)`` at the grid frequencies, finest level first."""
-    f = _radial_frequency(size, grid)
+def _weights(n_levels: int, size: tuple[int, int], crossover: torch.Tensor, grid, f: torch.Tensor | None = None
+             ) -> list[torch.Tensor]:
+    """The partition of unity ``ρ_k (B, h, w)`` at the grid frequencies (or at radial frequencies ``f``), finest first."""
+    f = _radial_frequency(size, grid) if f is None else f
     rest = torch.ones(crossover.shape[0], *f.shape, dtype=torch.float64, device=f.device)
     out = []
     for k in range(n_levels):
@@ -246,8 +243,8 @@ def _weights(n_levels: int, size: tuple[int, int], crossover: torch.Tensor, grid
     return out
 
 
-def coherent_spectral_density(levels, size, crossover, gains: torch.Tensor | None = None, dilation: int = 1
-                              ) -> torch.Tensor:
+def coherent_spectral_density(levels, size, crossover, gains: torch.Tensor | None = None, dilation: int = 1,
+                              diagonal: bool = False) -> torch.Tensor:
     """The blended spectral density of Gaussian-level SAR params (finest first) at ``size``.
 
     ``Σ_k ρ_k(ω) d_k² S_k(d_k ω) / |T_k(ω)|²`` with ``d_k = 2^k`` and the partition of unity
@@ -258,22 +255,26 @@ def coherent_spectral_density(levels, size, crossover, gains: torch.Tensor | Non
     frequency of the finest level's lattice, for a lattice ``dilation`` times coarser).
 
     Shape:
-        ``crossover (B,)`` (or a float); returns ``(B, C, C, H, W // 2 + 1)`` complex128.
+        ``crossover (B,)`` (or a float); returns ``(B, C, C, H, W // 2 + 1)`` complex128 (with
+        ``diagonal``: only the real diagonal ``(B, C, H, W // 2 + 1)``, a quarter of the work).
     """
     h, w = check_size(size)
     B = levels[0].batch_size
     c = torch.as_tensor(crossover, dtype=torch.float64, device=levels[0].coef.device).expand(B)
     grid = _grid((h, w), c.device)
-    S = _blend(levels, (h, w), c, grid)
+    S = _blend(levels, (h, w), c, grid, diagonal)
     if gains is not None:
-        S = S * octave_gain(gains.to(S.device), _radial_frequency((h, w), grid) / dilation)[:, None, None]
+        g = octave_gain(gains.to(S.device), _radial_frequency((h, w), grid) / dilation)
+        S = S * (g[:, None] if diagonal else g[:, None, None])
     return S
 
 
-def _blend(levels, size, crossover: torch.Tensor, grid) -> torch.Tensor:
-    S = 0
-    for rho, Sk in zip(_weights(len(levels), size, crossover, grid), _level_densities(levels, size, grid)):
-        S = S + rho[:, None, None] * Sk
+def _blend(levels, size, crossover: torch.Tensor, grid, diagonal: bool = False) -> torch.Tensor:
+    S = None
+    for rho, Sk in zip(_weights(len(levels), size, crossover, grid),
+                       _level_densities(levels, size, grid, diagonal=diagonal)):
+        Sk.mul_(rho[:, None] if diagonal else rho[:, None, None])  # in place: B·C²·H·Wr complex values
+        S = Sk if S is None else S.add_(Sk)
     return S
 
 
@@ -298,14 +299,21 @@ def octave_gain(gains: torch.Tensor, f: torch.Tensor, _interp=None) -> torch.Ten
     Gain ``j`` sits at the geometric centre ``2^(-1.5-j)`` of octave ``(2^(-2-j), 2^(-1-j)]``; in
     between, the dB values are interpolated linearly in ``log2 f``; outside, held constant.
     """
-    lo, hi, t = _interp if _interp is not None else _gain_interp(f, gains.shape[1])
-    return torch.exp((gains[:, lo] * (1 - t) + gains[:, hi] * t) * (math.log(10) / 10))
+    A = _interp if _interp is not None else _gain_interp(f, gains.shape[1])
+    v = gains.to(torch.float64) @ A  # the interpolation as one matmul
+    return torch.exp(v.mul_(math.log(10) / 10)).reshape(gains.shape[0], *f.shape)
 
 
-def _gain_interp(f: torch.Tensor, J: int):
-    pos = (-torch.log2(f.clamp_min(1e-300)) - 1.5).clamp(0, J - 1)
+def _gain_interp(f: torch.Tensor, J: int) -> torch.Tensor:
+    """The interpolation of :func:`octave_gain` as a matrix ``(J, f.numel())``."""
+    pos = (-torch.log2(f.to(torch.float64).flatten().clamp_min(1e-300)) - 1.5).clamp(0, J - 1)
     lo = pos.floor().long().clamp(max=J - 1)
-    return lo, (lo + 1).clamp(max=J - 1), pos - lo
+    hi = (lo + 1).clamp(max=J - 1)
+    t = pos - lo
+    col = torch.arange(pos.numel(), device=f.device)
+    A = torch.zeros(J, pos.numel(), dtype=torch.float64, device=f.device)
+    A.index_put_((lo, col), 1 - t, accumulate=True)
+    return A.index_put_((hi, col), t, accumulate=True)
 
 
 def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = True
@@ -323,35 +331,48 @@ def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = 
     Shape:
         ``x (B, C, H, W)`` (the training image) → crossover ``(B,)``, gains ``(B, J)`` or None.
     """
-    from .metrics import _periodic_component
+    from .models.sar import _abs2
+    from .models.spectral import periodic_spectrum
 
     H, W = x.shape[-2:]
     B = x.shape[0]
     dev = levels[0].coef.device
-    y = _periodic_component(x.to(torch.float64).to(dev))
-    y = y - y.mean((-2, -1), keepdim=True)
-    P = (torch.fft.rfft2(y).abs() ** 2).sum(1) / (H * W)  # (B, H, Wr)
+    Y = periodic_spectrum(x.to(dev))
+    Y[..., 0, 0] = 0  # the mean
+    P = _abs2(Y).sum(1) / (H * W)  # (B, H, Wr)
     grid = _grid((H, W), dev)
     f = _radial_frequency((H, W), grid)
     wcol = half_weights(W, dev)
     rings = [((f > 0.5 * j / 16) & (f <= 0.5 * (j + 1) / 16)) for j in range(16)]
     rings = torch.stack([m for m in rings if bool(m.any())]).to(torch.float64) * wcol  # (nb, H, Wr)
     octaves = _octave_masks((H, W), grid)
+    # Weights, gains and masks depend on the frequency only through |f|: every power is first
+    # averaged over the frequencies of one |f| (the masks summed), a few times fewer values.
+    f, inv = torch.unique(f.flatten(), return_inverse=True)
+    f = f[None]  # (1, R): a "grid" of the distinct |f|
+    wsum = f.new_zeros(f.shape).index_add_(-1, inv, wcol.expand(H, -1).flatten()[None])
 
-    def radial(Q, masks):  # (B, H, Wr) -> (B, n) mean power per mask
+    def by_radius(Q, mean=True):  # (..., H, Wr) -> (..., 1, R)
+        out = Q.new_zeros(*Q.shape[:-2], *f.shape).index_add_(-1, inv, (Q * wcol if mean else Q).flatten(-2)[..., None, :])
+        return out / wsum if mean else out
+
+    rings, octaves = by_radius(rings, False), by_radius(octaves, False)
+
+    def radial(Q, masks):  # (B, 1, R) -> (B, n) mean power per mask
         return torch.einsum("bhw,nhw->bn", Q, masks) / masks.sum((-2, -1))
 
     def db(v):
         return 10 * torch.log10(v.clamp_min(1e-30))
 
+    P = by_radius(P)
     target, target_oct = db(radial(P, rings)), radial(P, octaves)
-    dens = _level_densities(levels, (H, W), grid, trace=True)
+    dens = [by_radius(d) for d in _level_densities(levels, (H, W), grid, trace=True)]
     best = torch.full((B,), math.inf, dtype=torch.float64, device=dev)
     choice = torch.zeros(B, dtype=torch.float64, device=dev)
     gains = torch.zeros(B, octaves.shape[0], dtype=torch.float64, device=dev)
     interp = _gain_interp(f, octaves.shape[0])
     for c in torch.as_tensor(candidates, dtype=torch.float64, device=dev):
-        rho = _weights(len(levels), (H, W), c.expand(B), grid)
+        rho = _weights(len(levels), (H, W), c.expand(B), grid, f)
         model = sum(r * d for r, d in zip(rho, dens))
         g = torch.zeros_like(gains)
         if calibrate:
@@ -380,8 +401,7 @@ def plane_scale(levels, x: torch.Tensor, crossover: torch.Tensor, gains: torch.T
     the per-plane balance. Planes with no variance keep 1.
     """
     H, W = x.shape[-2:]
-    S = coherent_spectral_density(levels, (H, W), crossover, gains)
-    d = torch.diagonal(S, dim1=1, dim2=2).real.permute(0, 3, 1, 2)  # (B, C, H, Wr)
+    d = coherent_spectral_density(levels, (H, W), crossover, gains, diagonal=True)  # (B, C, H, Wr)
     wcol = half_weights(W, d.device).clone()
     d = d * wcol
     d[..., 0, 0] = 0

@@ -39,7 +39,6 @@ from .base import (
     check_images,
     check_size,
     check_texture,
-    shrink_to_valid,
 )
 from .region import StationaryRegion, check_grid, min_abs
 from .spectral import half_weights as _half_weights
@@ -236,7 +235,7 @@ def correlations(y: torch.Tensor, support: Support, method: str = "auto") -> tup
 
     Returns a dense ``(B, C, C, 2R + 1, 2R + 1)`` float64 tensor indexed by ``u + R`` (only
     the lags the support needs are filled on the direct path) and ``R``.
-    ``method``: ``"direct"`` (shifted products), ``"fft"`` or ``"auto"`` (direct for few lags).
+    ``method``: ``"direct"`` (shifted products), ``"fft"`` or ``"auto"`` (direct for at most 20 half-plane lags).
 
     Shape:
         y: zero-mean ``(B, C, H, W)``.
@@ -245,14 +244,26 @@ def correlations(y: torch.Tensor, support: Support, method: str = "auto") -> tup
     lags, R = _lag_window(support)
     half = [u for u in lags if u[0] > 0 or (u[0] == 0 and u[1] >= 0)]
     if method == "auto":
-        method = "direct" if len(half) <= 12 else "fft"
+        # measured crossover (1 thread, 64² to 256², 3 planes): about 20 half-plane lags
+        method = "direct" if len(half) <= 20 else "fft"
     n = 2 * R + 1
     if method == "fft":
-        f = torch.fft.rfft2(y)
-        cc = torch.fft.irfft2(f.conj().unsqueeze(2) * f.unsqueeze(1), s=(H, W)) / (H * W)
         idx1 = torch.arange(-R, R + 1, device=y.device) % H
         idx2 = torch.arange(-R, R + 1, device=y.device) % W
-        return cc[..., idx1[:, None], idx2[None, :]], R
+        # Pairs j <= k only (C_kj(u) = C_jk(-u)), a few images at a time (the cross spectra of a
+        # whole batch at 256² are ~100 MB: out of cache, several times slower per image).
+        pairs = [(j, k) for j in range(C) for k in range(j, C)]
+        jj = torch.tensor([j for j, _ in pairs], device=y.device)
+        kk = torch.tensor([k for _, k in pairs], device=y.device)
+        out = y.new_empty(B, C, C, n, n)
+        step = max(1, (16 << 20) // (16 * len(pairs) * H * (W // 2 + 1)))
+        for b0 in range(0, B, step):
+            f = torch.fft.rfft2(y[b0:b0 + step])
+            cc = torch.fft.irfft2(f[:, jj].conj() * f[:, kk], s=(H, W)) / (H * W)
+            win = cc[..., idx1[:, None], idx2[None, :]]  # (b, P, n, n)
+            out[b0:b0 + step, jj, kk] = win
+            out[b0:b0 + step, kk, jj] = win.flip(-1, -2)
+        return out, R
     if method != "direct":
         raise ValueError(f"correlation method must be 'auto', 'direct' or 'fft', got {method!r}")
     # Direct path without one copy per lag: lay y out in a (H + 2R) x (W + 2R) frame twice,
@@ -360,30 +371,131 @@ def radial_gain(gain_db: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
     >>> g.tolist()
     [[1.0, 1.0]]
     """
+    return _radial_power(gain_db, f, 1.0)
+
+
+def _radial_interp(f: torch.Tensor) -> torch.Tensor:
+    """The linear interpolation from :data:`RADIAL_NODES` to the frequencies ``f`` as a matrix ``(K, f.numel())``."""
     K = len(RADIAL_NODES)
-    pos = ((f.to(torch.float64) * (2 * RADIAL_RINGS)) - 0.5).clamp(0, K - 1)
+    pos = ((f.to(torch.float64).flatten() * (2 * RADIAL_RINGS)) - 0.5).clamp(0, K - 1)
     lo = pos.floor().long().clamp(max=K - 1)
     hi = (lo + 1).clamp(max=K - 1)
     t = pos - lo
+    A = torch.zeros(K, pos.numel(), dtype=torch.float64, device=f.device)
+    col = torch.arange(pos.numel(), device=f.device)
+    A.index_put_((lo, col), 1 - t, accumulate=True)
+    return A.index_put_((hi, col), t, accumulate=True)
+
+
+def _radial_power(gain_db: torch.Tensor, f: torch.Tensor, p: float = 0.5) -> torch.Tensor:
+    """``g^p`` of :func:`radial_gain` (``p = 0.5``: the amplitude), the interpolation as one matmul."""
     g = gain_db.to(torch.float64)
-    v = g[..., lo.flatten()] * (1 - t.flatten()) + g[..., hi.flatten()] * t.flatten()
-    return torch.exp(v * (math.log(10) / 10)).reshape(*g.shape[:-1], *f.shape)
+    v = g.reshape(-1, g.shape[-1]) @ _radial_interp(f)
+    return torch.exp(v.mul_(p * math.log(10) / 10)).reshape(*g.shape[:-1], *f.shape)
 
 
-def _radial_matrix(radial: torch.Tensor, basis: torch.Tensor | None, f: torch.Tensor) -> torch.Tensor:
-    """Amplitudes ``sqrt g_k (B, C, *f)`` (``basis`` None) or ``M = U diag(sqrt g) Uᵀ (B, C, C, *f)``."""
-    amp = radial_gain(radial, f).sqrt()
+def _abs2(x: torch.Tensor) -> torch.Tensor:
+    """``|x|²`` of a complex tensor: one pass over its real view (twice as fast as ``x.real ** 2 + x.imag ** 2``)."""
+    r = torch.view_as_real(x)
+    return torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1])
+
+
+def _radial_matrix(radial: torch.Tensor, basis: torch.Tensor | None, f: torch.Tensor):
+    """The radial factor ``M = U diag(sqrt g) Uᵀ`` at frequencies ``f``, for :func:`_apply_radial`.
+
+    Amplitudes ``sqrt g_k (B, C, *f)`` (``basis`` None: ``M`` is diagonal), else the pair
+    ``(U (B, C, C) float64, sqrt g (B, C, *f))``: ``M`` is never formed (applying it as two
+    real ``C × C`` products is several times cheaper than a per-frequency matrix product).
+    """
+    amp = _radial_power(radial, f)
     if basis is None:
         return amp
-    U = basis.to(torch.float64)
-    return torch.einsum("bik,bk...,bjk->bij...", U, amp, U)
+    return basis.to(torch.float64), amp
 
 
-def _apply_radial(F: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
+def _rotate(U: torch.Tensor, F: torch.Tensor, transpose: bool = False) -> torch.Tensor:
+    """``U F`` (or ``Uᵀ F``) for real ``U (B, C, C)`` and ``F (B, C, ...)`` (complex or real): one bmm."""
+    B, C = F.shape[:2]
+    X = torch.view_as_real(F.contiguous()) if F.is_complex() else F.contiguous()
+    U = U.transpose(1, 2) if transpose else U
+    Y = torch.bmm(U.to(X.dtype), X.reshape(B, C, -1)).reshape(X.shape)
+    return torch.view_as_complex(Y) if F.is_complex() else Y
+
+
+def _apply_radial(F: torch.Tensor, R) -> torch.Tensor:
     """``M F`` for a full filter ``F (B, C, C, h, w)`` and :func:`_radial_matrix` ``R``."""
-    if R.dim() == F.dim() - 1:  # diagonal M: scale row i
+    if isinstance(R, torch.Tensor):  # diagonal M: scale row i
         return F * R[:, :, None].to(F.real.dtype)
-    return torch.einsum("bikhw,bkjhw->bijhw", R.to(F.dtype), F)
+    U, amp = R
+    G = _rotate(U, F, transpose=True)
+    G.mul_(amp[:, :, None].to(G.real.dtype))
+    return _rotate(U, G)
+
+
+def _rotated_inverse(coef: torch.Tensor, support: Support, size: tuple[int, int], basis: torch.Tensor | None = None,
+                     scale: torch.Tensor | None = None, dilation: int = 1, grid=None, reduce=None,
+                     block_bytes: int = 4 << 20):
+    """``Uᵀ Λ^{-1} diag(scale)`` at ``dilation`` times the frequencies of the rfft half grid of ``size``.
+
+    ``grid``: row and column indices of that half grid (default: all of it); ``basis`` ``U``
+    (B, C, C) real (None: identity); ``scale (B, C)`` scales the columns (None: 1). For C ≤ 3
+    the adjugate and the determinant are exact trigonometric polynomials (:func:`_adjugate_polys`)
+    with ``Uᵀ`` and ``scale`` folded into their small coefficient windows, evaluated by two
+    matmuls each (as :func:`sar_filter`): no elementwise 3 × 3 algebra on the grid.
+    Returns complex128 ``(B, C, C, h, w)`` and ``det Λ (B, h, w)``.
+
+    ``reduce(values, det, rows)``: evaluate in blocks of grid rows (``rows``: a slice of them,
+    about ``block_bytes`` of values each, so the work stays in cache) and return the blocks'
+    results concatenated along dim -2 instead.
+    """
+    H, W = size
+    dev = coef.device
+    if grid is None:
+        t1 = torch.arange(H, dtype=torch.float64, device=dev)
+        t2 = torch.arange(W // 2 + 1, dtype=torch.float64, device=dev)
+    else:
+        t1, t2 = (t.to(torch.float64) for t in grid)
+
+    def phases(R, t, n):
+        s = torch.arange(-R, R + 1, dtype=torch.float64, device=dev)
+        return torch.exp(1j * 2 * math.pi * dilation * s[:, None] * t[None, :] / n)
+
+    B, C = coef.shape[0], support.planes
+    if C <= 3 and not _is_diagonal(support):
+        adj, det_poly = _adjugate_polys(coef, support)
+        n = det_poly.shape[-1]
+        P = torch.stack([a for row in adj for a in row], 1).reshape(B, C, C, n, n)
+        if scale is not None:
+            P = P * scale.to(torch.float64)[:, None, :, None, None]
+        if basis is not None:
+            P = _rotate(basis.to(torch.float64), P, transpose=True)
+        e1, e2 = phases(n // 2, t1, H), phases(n // 2, t2, W)
+        P = P.reshape(B * C * C, n, n).to(torch.complex128) @ e2  # the column transform: once for all rows
+        dp = det_poly.to(torch.complex128) @ e2
+
+        def block(e1):
+            det = e1.transpose(0, 1) @ dp
+            vals = (e1.transpose(0, 1) @ P).reshape(B, C, C, e1.shape[1], t2.numel())
+            return vals.mul_((1 / det)[:, None, None]), det
+    else:
+        K, R = _coef_kernel(coef.to(torch.float64), support)
+        n = 2 * R + 1
+        e1, e2 = phases(R, t1, H), phases(R, t2, W)
+        Ke = K.to(torch.complex128).reshape(B * C * C, n, n) @ e2
+
+        def block(e1):
+            lam = -(e1.T @ Ke).reshape(B, C, C, e1.shape[1], t2.numel())
+            lam.diagonal(dim1=1, dim2=2).add_(1)
+            inv, det = _inverse(lam, None if scale is None else scale.to(torch.float64))
+            if basis is not None:
+                inv = _rotate(basis.to(torch.float64), inv, transpose=True)
+            return inv, det
+
+    if reduce is None:
+        return block(e1)
+    step = max(1, block_bytes // (16 * B * C * C * t2.numel()))
+    return torch.cat([reduce(*block(e1[:, r0:r0 + step]), slice(r0, min(r0 + step, t1.numel())))
+                      for r0 in range(0, t1.numel(), step)], dim=-2)
 
 
 def _ring_index(f: torch.Tensor, W: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -412,12 +524,38 @@ def _ring_target(z: torch.Tensor, extra: torch.Tensor | None = None) -> tuple[to
     periodic component lacks).
     """
     H, W = z.shape[-2:]
-    P = (torch.fft.rfft2(z.to(torch.float64)).abs() ** 2).sum(1) / (H * W)
+    P = _abs2(torch.fft.rfft2(z.to(torch.float64))).sum(1) / (H * W)
     ti, tw = _ring_index(_radial_freq((H, W), z.device), W)
     target, wt = _ring_means(P, ti, tw)
     if extra is not None:
         target[:, 0] += extra.to(torch.float64).clamp_min(0) * (H * W) / wt[0].clamp_min(1e-300)
     return target, wt
+
+
+_RADIAL_SETUP: dict = {}
+
+
+def _radial_fit_setup(size: tuple[int, int], device):
+    """Per model grid (cached): the index of each half-grid frequency's distinct ``|f|``, the
+    column weights, the ring means over the distinct ``|f|`` as a matrix ``(K, R)``, the gain
+    interpolation to them ``(K, R)`` and the rings' weights ``(K,)``."""
+    key = (size, str(device))
+    if key not in _RADIAL_SETUP:
+        if len(_RADIAL_SETUP) > 32:
+            _RADIAL_SETUP.clear()
+        f = _radial_freq(size, device)
+        mi, mw = _ring_index(f, size[1])
+        fu, inv = torch.unique(f.flatten(), return_inverse=True)
+        ri = mi.flatten().new_empty(fu.numel()).scatter_(0, inv, mi.flatten())  # (one ring per |f|)
+        K = len(RADIAL_NODES)
+        msum = torch.zeros(K, dtype=torch.float64, device=device).index_add_(0, mi.flatten().clamp_min(0),
+                                                                           mw.flatten() * (mi.flatten() >= 0))
+        A = torch.zeros(K, fu.numel(), dtype=torch.float64, device=device)
+        ok = ri >= 0
+        A[ri[ok], ok.nonzero().flatten()] = 1.0
+        A = A / msum.clamp_min(1e-300)[:, None]
+        _RADIAL_SETUP[key] = (inv, mw.flatten(), A, _radial_interp(fu), msum)
+    return _RADIAL_SETUP[key]
 
 
 def fit_radial_gain(model: torch.Tensor, model_size: tuple[int, int], z: torch.Tensor | None = None,
@@ -437,25 +575,16 @@ def fit_radial_gain(model: torch.Tensor, model_size: tuple[int, int], z: torch.T
     """
     tgt, wt = _ring_target(z, extra) if target is None else target
     K = len(RADIAL_NODES)
-    f = _radial_freq(model_size, model.device)
-    mi, mw = _ring_index(f, model_size[1])
-    # Ring means as one matmul; the interpolation's indices once.
-    A = torch.zeros(K, f.numel(), dtype=torch.float64, device=model.device)
-    ok = (mi >= 0).flatten()
-    A[mi.flatten()[ok], ok.nonzero().flatten()] = mw.flatten()[ok]
-    msum = A.sum(1)
-    A = A / msum.clamp_min(1e-300)[:, None]
-    pos = ((f.flatten() * (2 * RADIAL_RINGS)) - 0.5).clamp(0, K - 1)
-    lo = pos.floor().long().clamp(max=K - 1)
-    hi = (lo + 1).clamp(max=K - 1)
-    t = pos - lo
-    mod = model.reshape(model.shape[0], -1).to(torch.float64)
+    inv, mw, A, interp, msum = _radial_fit_setup(tuple(model_size), model.device)
+    # The gain depends on |f| only: the model's weighted power summed over each distinct |f| first.
+    mod = model.reshape(model.shape[0], -1).to(torch.float64) * mw
+    mod = mod.new_zeros(mod.shape[0], A.shape[1]).index_add_(1, inv, mod)
     valid = (wt > 0) & (msum > 0)
     g = mod.new_zeros(mod.shape[0], K) if start is None else start.to(torch.float64).clone()
     tdb = 10 * torch.log10(tgt.clamp_min(1e-300))
     c = math.log(10) / 10
     for _ in range(iters):
-        m = (mod * torch.exp((g[:, lo] * (1 - t) + g[:, hi] * t) * c)) @ A.T
+        m = (mod * torch.exp((g @ interp).mul_(c))) @ A.T
         step = tdb - 10 * torch.log10(m.clamp_min(1e-300))
         g = (g + torch.where(valid, step, torch.zeros_like(step))).clamp(-RADIAL_MAX_DB, RADIAL_MAX_DB)
     if not bool(valid.all()):
@@ -611,16 +740,22 @@ def _adjugate_polys(coef: torch.Tensor, support: Support) -> tuple[list[list[tor
         det = _polymul(m[0][0], m[1][1]) - _polymul(m[0][1], m[1][0])
         adj = [[m[1][1], -m[0][1]], [-m[1][0], m[0][0]]]
     else:
-        def cof(a, b, c, d):
-            return _polymul(m[a[0]][a[1]], m[b[0]][b[1]]) - _polymul(m[c[0]][c[1]], m[d[0]][d[1]])
-
-        c00 = cof((1, 1), (2, 2), (1, 2), (2, 1))
-        c01 = cof((1, 2), (2, 0), (1, 0), (2, 2))
-        c02 = cof((1, 0), (2, 1), (1, 1), (2, 0))
-        det = _polymul(m[0][0], c00) + _polymul(m[0][1], c01) + _polymul(m[0][2], c02)
-        adj = [[c00, cof((0, 2), (2, 1), (0, 1), (2, 2)), cof((0, 1), (1, 2), (0, 2), (1, 1))],
-               [c01, cof((0, 0), (2, 2), (0, 2), (2, 0)), cof((0, 2), (1, 0), (0, 0), (1, 2))],
-               [c02, cof((0, 1), (2, 0), (0, 0), (2, 1)), cof((0, 0), (1, 1), (0, 1), (1, 0))]]
+        # adj[i][j] = cofactor[j][i] = m[a] m[b] - m[c] m[d]: all 18 products in one grouped conv.
+        specs = [[((1, 1), (2, 2), (1, 2), (2, 1)), ((0, 2), (2, 1), (0, 1), (2, 2)), ((0, 1), (1, 2), (0, 2), (1, 1))],
+                 [((1, 2), (2, 0), (1, 0), (2, 2)), ((0, 0), (2, 2), (0, 2), (2, 0)), ((0, 2), (1, 0), (0, 0), (1, 2))],
+                 [((1, 0), (2, 1), (1, 1), (2, 0)), ((0, 1), (2, 0), (0, 0), (2, 1)), ((0, 0), (1, 1), (0, 1), (1, 0))]]
+        flat = [sp for row in specs for sp in row]
+        B = L.shape[0]
+        left = torch.cat([m[sp[k][0]][sp[k][1]] for k in (0, 2) for sp in flat])
+        right = torch.cat([m[sp[k][0]][sp[k][1]] for k in (1, 3) for sp in flat])
+        prod = _polymul(left, right)
+        prod = prod.reshape(2, 9, B, *prod.shape[-2:])
+        cofs = prod[0] - prod[1]  # (9, B, ., .)
+        adj = [[cofs[3 * i + j] for j in range(C)] for i in range(C)]
+        # det = m00 c00 + m01 c01 + m02 c02 (c0j = adj[j][0])
+        dp = _polymul(torch.cat([m[0][0], m[0][1], m[0][2]]), torch.cat([cofs[0], cofs[3], cofs[6]]))
+        dp = dp.reshape(3, B, *dp.shape[-2:])
+        det = dp[0] + dp[1] + dp[2]
     nd = det.shape[-1]
     return [[_pad_to(a, nd) for a in row] for row in adj], det
 
@@ -1614,32 +1749,40 @@ class SAREstimator(nn.Module):
 
         bgrid = (min(grid[0], BAND_GRID), min(grid[1], BAND_GRID))  # ring powers: a coarse grid does
 
+        ring_target: list = []  # of the training planes: the same for every call
+
         def fit_band(coef, sigma2):
-            cz, cr = comps(z), comps(z_raw)
-            extra = cr.pow(2).mean((-2, -1)) - cz.pow(2).mean((-2, -1))  # the crop's smooth part
-            tg = _ring_target(cz.reshape(B * C, 1, *z.shape[-2:]), BAND_SMOOTH_SHARE * extra.reshape(-1))
-            g = fit_radial_gain(_band_model(coef, sigma2), bgrid, target=tg).reshape(B, C, -1)
+            if not ring_target:
+                cz, cr = comps(z), comps(z_raw)
+                extra = cr.pow(2).mean((-2, -1)) - cz.pow(2).mean((-2, -1))  # the crop's smooth part
+                ring_target.append(_ring_target(cz.reshape(B * C, 1, *z.shape[-2:]), BAND_SMOOTH_SHARE * extra.reshape(-1)))
+            tg = ring_target[0]
+            # Uᵀ Λ^{-1} (the components' filters) and its |.|² on the coarse grid: the same in every round.
+            if _is_diagonal(support):
+                lam = sar_transfer(coef, support, bgrid)
+                rot = None
+                a2 = _abs2(torch.diag_embed(1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2))
+            else:
+                rot = _rotated_inverse(coef, support, bgrid, basis=rbasis)[0]
+                a2 = _abs2(rot)
+
+            def band_model(sigma2):
+                return (a2 * sigma2.to(torch.float64)[:, None, :, None, None]).sum(2).reshape(B * C, bgrid[0], -1)
+
+            g = fit_radial_gain(band_model(sigma2), bgrid, target=tg).reshape(B, C, -1)
             # The per-plane calibration that follows moves the band powers (the model's colour
             # cross-covariances): alternate the two a few times on the coarse grid.
             for _ in range(BAND_ROUNDS if self.calibrate else 0):
-                pb = _inverse_power(coef, support, bgrid, radial=g, radial_basis=rbasis)
+                pb = _inverse_power(coef, support, bgrid, radial=g, radial_basis=rbasis, rotated=rot)
                 s2, e = calibrate_variance(coef, sigma2, support, bgrid, target, iters=0, radial=g, power=pb,
                                            radial_basis=rbasis)
                 if float(e.abs().max()) > 1e-6:
                     break
                 sigma2 = s2
-                g = fit_radial_gain(_band_model(coef, sigma2), bgrid, target=tg, start=g.reshape(B * C, -1)
+                g = fit_radial_gain(band_model(sigma2), bgrid, target=tg, start=g.reshape(B * C, -1)
                                     ).reshape(B, C, -1)
-            return g, _inverse_power(coef, support, grid, radial=g, radial_basis=rbasis)
-
-        def _band_model(coef, sigma2):
-            lam = sar_transfer(coef, support, bgrid)
-            inv = torch.diag_embed(1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2) \
-                if _is_diagonal(support) else _inverse(lam)[0]
-            if rbasis is not None:
-                inv = torch.einsum("bki,bkjhw->bijhw", rbasis.to(inv.dtype), inv)
-            model = ((inv.real ** 2 + inv.imag ** 2) * sigma2.to(torch.float64)[:, None, :, None, None]).sum(2)
-            return model.reshape(B * C, bgrid[0], -1)
+            return g, _inverse_power(coef, support, grid, radial=g, radial_basis=rbasis,
+                                     rotated=rot if grid == bgrid else None)
 
         if band:
             radial, power = fit_band(coef, sigma2)
@@ -1648,29 +1791,34 @@ class SAREstimator(nn.Module):
             sigma2, err = calibrate_variance(coef, sigma2, support, grid, target, iters=0 if self.stabilize else 200,
                                              radial=radial, power=power, radial_basis=rbasis)
             failed = err.abs().amax(1) > 1e-6
-            for b in failed.nonzero().flatten().tolist():
+            fb = failed.nonzero().flatten()
+            if fb.numel() and not self.stabilize:
+                b = int(fb[0])
                 i = int(err[b].abs().argmax())
-                if not self.stabilize:
-                    raise UnstableModelError(
-                        f"image {b} plane {i}: the variance cannot be calibrated: the fitted filter's "
-                        f"coupling of the planes alone gives it {float(1 + err[b, i]):.3g}× its sample "
-                        "variance (a near-singular colour coupling, typical of band-limited input); "
-                        "pass stabilize=True to shrink the coefficients until it can")
-
+                raise UnstableModelError(
+                    f"image {b} plane {i}: the variance cannot be calibrated: the fitted filter's "
+                    f"coupling of the planes alone gives it {float(1 + err[b, i]):.3g}× its sample "
+                    "variance (a near-singular colour coupling, typical of band-limited input); "
+                    "pass stabilize=True to shrink the coefficients until it can")
+            if fb.numel():
+                # Each failed image's own bisection, all of them in one batch per step.
                 coarse = (min(grid[0], 64), min(grid[1], 64))
+                cf, tf = coef[fb], target[fb]
+                rf = None if radial is None else radial[fb]
+                uf = None if rbasis is None else rbasis[fb]
 
-                def feasible(c, b=b, g=coarse):  # a positive exact σ exists
-                    K = _implied_gain(coef[b:b + 1] * c, support, g, poly=False,
-                                      radial=None if radial is None else radial[b:b + 1],
-                                      radial_basis=None if rbasis is None else rbasis[b:b + 1])
-                    sol = torch.linalg.solve(K, target[b:b + 1].unsqueeze(-1)).squeeze(-1)
-                    return (sol / target[b:b + 1]).amin(1)
+                def feasible(c, g=coarse, r=slice(None)):  # a positive exact σ exists
+                    K = _implied_gain(cf[r] * c[:, None], support, g, poly=False,
+                                      radial=None if rf is None else rf[r], radial_basis=None if uf is None else uf[r])
+                    sol = torch.linalg.solve(K, tf[r].unsqueeze(-1)).squeeze(-1)
+                    return (sol / tf[r]).amin(1)
 
-                c = shrink_to_valid(feasible, 1e-3, steps=8)  # on a cheap 64² grid first
-                if float(feasible(c, g=grid)) < 1e-3:  # not enough on the fit grid: bisect there
-                    c = shrink_to_valid(lambda t, b=b: feasible(t, b, grid), 1e-3, steps=8)
-                shrink[b] = shrink[b] * c
-                coef[b] = coef[b] * c
+                c = _shrink_each(feasible, fb.numel(), 1e-3, 8, coef.device)  # on a cheap 64² grid first
+                redo = (feasible(c, grid) < 1e-3).nonzero().flatten()  # not enough on the fit grid: bisect there
+                if redo.numel():
+                    c[redo] = _shrink_each(lambda t: feasible(t, grid, redo), redo.numel(), 1e-3, 8, coef.device)
+                shrink[fb] = shrink[fb] * c
+                coef[fb] = coef[fb] * c[:, None].to(coef.dtype)
             if failed.any():
                 sigma2 = _residual_variance(coef, eqs, slices).clamp_min(1e-300)
                 s_ls, r_old = sigma2, radial
@@ -1699,6 +1847,22 @@ class SAREstimator(nn.Module):
 
     def extra_repr(self) -> str:
         return f"method={self.method!r}, spectral={self.spectral!r}, support={self.support!r}"
+
+
+def _shrink_each(measure, n: int, tol: float, steps: int, device=None) -> torch.Tensor:
+    """:func:`~torchbtf.models.base.shrink_to_valid` for ``n`` independent entries at once.
+
+    ``measure(c)`` maps factors ``c (n,)`` to the entries' validity measures ``(n,)``; each
+    entry's result is that of its own bisection (``1`` where ``measure(1) >= tol``).
+    """
+    one = torch.ones(n, dtype=torch.float64, device=device)
+    whole = measure(one) >= tol
+    lo, hi = torch.zeros_like(one), one.clone()
+    for _ in range(steps):
+        mid = 0.5 * (lo + hi)
+        ok = measure(mid) >= tol
+        lo, hi = torch.where(ok, mid, lo), torch.where(ok, hi, mid)
+    return torch.where(whole, one, lo)
 
 
 def _variance_ratio(coef: torch.Tensor, sigma2: torch.Tensor, support: Support, size, sample_var: torch.Tensor
@@ -1741,17 +1905,30 @@ def _implied_gain(coef: torch.Tensor, support: Support, size, poly: bool = True,
 
 
 def _inverse_power(coef: torch.Tensor, support: Support, size, poly: bool = True,
-                   radial: torch.Tensor | None = None, radial_basis: torch.Tensor | None = None) -> torch.Tensor:
+                   radial: torch.Tensor | None = None, radial_basis: torch.Tensor | None = None,
+                   rotated: torch.Tensor | None = None) -> torch.Tensor:
     """``|(M_t Λ_t^{-1})_{ij}|²`` on the rfft half grid of ``size``: float64 ``(B, C, C, H, W // 2 + 1)``.
 
     ``M``: the radial factor of ``radial``/``radial_basis`` (:class:`SARParams`); identity if None.
+    ``rotated``: ``Uᵀ Λ^{-1}`` of :func:`_rotated_inverse` on this grid, already computed (a
+    non-diagonal support with ``radial``).
     """
     H, W = size
     if radial is not None:
-        lam = sar_transfer(coef, support, (H, W))
-        inv = _inverse(lam)[0] if not _is_diagonal(support) else torch.diag_embed(
-            1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2)
-        inv = _apply_radial(inv, _radial_matrix(radial, radial_basis, _radial_freq((H, W), coef.device)))
+        if _is_diagonal(support):
+            lam = sar_transfer(coef, support, (H, W))
+            inv = torch.diag_embed(1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2)
+            inv = _apply_radial(inv, _radial_matrix(radial, radial_basis, _radial_freq((H, W), coef.device)))
+        else:  # M Λ^{-1} = U diag(sqrt g) (Uᵀ Λ^{-1}), Uᵀ folded into the adjugate's windows
+            amp = _radial_power(radial, _radial_freq((H, W), coef.device))[:, :, None]  # (B, C, 1, h, w)
+
+            def finish(inv, det=None, rows=slice(None)):
+                inv = inv * amp[..., rows, :]
+                return _abs2(inv if radial_basis is None else _rotate(radial_basis.to(torch.float64), inv))
+
+            if rotated is not None:
+                return finish(rotated)
+            return _rotated_inverse(coef, support, (H, W), basis=radial_basis, reduce=finish)
         return inv.real ** 2 + inv.imag ** 2
     C = support.planes
     if poly and not _is_diagonal(support) and C <= 3:
