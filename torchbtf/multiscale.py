@@ -147,33 +147,25 @@ def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False
     times finer. Exact for any size (no resampling of a coarse grid). ``trace``: only the real
     trace ``(B, h, w)``.
     """
-    from .models.sar import _inverse  # closed-form C <= 3 inverse of the SAR synthesis
+    from .models.sar import _abs2, _radial_power, _rotate, _rotated_inverse
 
-    H, W = size
-    B, C = p.sigma2.shape
-    R = max(p.support.radius, 0)
-    n = 2 * R + 1
-    dev = p.coef.device
-    K = torch.zeros(B, C * C * n * n, dtype=torch.float64, device=dev)
-    idx = [((i * C + j) * n + s[0] + R) * n + s[1] + R for i, j, s in p.support.terms]
-    K[:, idx] = p.coef.to(torch.float64)
-    K = K.reshape(B, C, C, n, n)
-    s = torch.arange(-R, R + 1, dtype=torch.float64, device=dev)
-    t1, t2 = (t.to(torch.float64) for t in grid)
-    e1 = torch.exp(1j * 2 * math.pi * d * s[:, None] * t1[None] / H)  # (n, h)
-    e2 = torch.exp(1j * 2 * math.pi * d * s[:, None] * t2[None] / W)  # (n, w)
-    lam = -(e1.T @ (K.to(torch.complex128).reshape(B * C * C, n, n) @ e2)).reshape(B, C, C, t1.numel(), t2.numel())
-    lam.diagonal(dim1=1, dim2=2).add_(1)
-    F, _ = _inverse(lam, p.sigma2.to(torch.float64).sqrt())  # Λ^{-1} Σ^{1/2}
-    if getattr(p, "radial", None) is not None:  # the level's band-limit factor, at its own frequency d f
-        from .models.sar import _apply_radial, _radial_matrix
+    rad = getattr(p, "radial", None)
+    U = None if rad is None else p.radial_basis
+    f = _radial_frequency(size, grid)
 
-        F = _apply_radial(F, _radial_matrix(p.radial, p.radial_basis, d * _radial_frequency(size, grid)))
-    if p.basis is not None:
-        F = torch.einsum("bik,bkjhw->bijhw", p.basis.to(torch.complex128), F)
-    if trace:
-        return (F.real ** 2 + F.imag ** 2).sum((1, 2))
-    return torch.einsum("bikhw,bjkhw->bijhw", F, F.conj())
+    def finish(F, det, rows):
+        if rad is not None:  # the level's band-limit factor, at its own frequency d f
+            F.mul_(_radial_power(rad, d * f[rows])[:, :, None])
+            if U is not None:
+                F = _rotate(U.to(torch.float64), F)
+        if p.basis is not None:
+            F = _rotate(p.basis.to(torch.float64), F)
+        return _abs2(F).sum((1, 2)) if trace else (F[:, :, None] * F[:, None].conj()).sum(3)  # F F^H
+
+    # F = B M Λ^{-1} Σ^{1/2}, M = U diag(sqrt g) Uᵀ: Uᵀ and Σ^{1/2} folded into the adjugate's
+    # windows (sar._rotated_inverse), then one row scaling and real C × C products, in
+    # cache-sized blocks of rows.
+    return _rotated_inverse(p.coef, p.support, size, U, p.sigma2.to(torch.float64).sqrt(), d, grid, reduce=finish)
 
 
 def _binomial_gain(size: tuple[int, int], d: int, grid) -> torch.Tensor:
@@ -227,9 +219,10 @@ def _level_densities(levels, size: tuple[int, int], grid, trace: bool = False, d
     return out
 
 
-def _weights(n_levels: int, size: tuple[int, int], crossover: torch.Tensor, grid) -> list[torch.Tensor]:
-    """The partition of unity ``ρ_k (B, h, w)`` at the grid frequencies, finest level first."""
-    f = _radial_frequency(size, grid)
+def _weights(n_levels: int, size: tuple[int, int], crossover: torch.Tensor, grid, f: torch.Tensor | None = None
+             ) -> list[torch.Tensor]:
+    """The partition of unity ``ρ_k (B, h, w)`` at the grid frequencies (or at radial frequencies ``f``), finest first."""
+    f = _radial_frequency(size, grid) if f is None else f
     rest = torch.ones(crossover.shape[0], *f.shape, dtype=torch.float64, device=f.device)
     out = []
     for k in range(n_levels):
@@ -291,14 +284,21 @@ def octave_gain(gains: torch.Tensor, f: torch.Tensor, _interp=None) -> torch.Ten
     Gain ``j`` sits at the geometric centre ``2^(-1.5-j)`` of octave ``(2^(-2-j), 2^(-1-j)]``; in
     between, the dB values are interpolated linearly in ``log2 f``; outside, held constant.
     """
-    lo, hi, t = _interp if _interp is not None else _gain_interp(f, gains.shape[1])
-    return torch.exp((gains[:, lo] * (1 - t) + gains[:, hi] * t) * (math.log(10) / 10))
+    A = _interp if _interp is not None else _gain_interp(f, gains.shape[1])
+    v = gains.to(torch.float64) @ A  # the interpolation as one matmul
+    return torch.exp(v.mul_(math.log(10) / 10)).reshape(gains.shape[0], *f.shape)
 
 
-def _gain_interp(f: torch.Tensor, J: int):
-    pos = (-torch.log2(f.clamp_min(1e-300)) - 1.5).clamp(0, J - 1)
+def _gain_interp(f: torch.Tensor, J: int) -> torch.Tensor:
+    """The interpolation of :func:`octave_gain` as a matrix ``(J, f.numel())``."""
+    pos = (-torch.log2(f.to(torch.float64).flatten().clamp_min(1e-300)) - 1.5).clamp(0, J - 1)
     lo = pos.floor().long().clamp(max=J - 1)
-    return lo, (lo + 1).clamp(max=J - 1), pos - lo
+    hi = (lo + 1).clamp(max=J - 1)
+    t = pos - lo
+    col = torch.arange(pos.numel(), device=f.device)
+    A = torch.zeros(J, pos.numel(), dtype=torch.float64, device=f.device)
+    A.index_put_((lo, col), 1 - t, accumulate=True)
+    return A.index_put_((hi, col), t, accumulate=True)
 
 
 def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = True
@@ -316,35 +316,48 @@ def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = 
     Shape:
         ``x (B, C, H, W)`` (the training image) → crossover ``(B,)``, gains ``(B, J)`` or None.
     """
-    from .metrics import _periodic_component
+    from .models.sar import _abs2
+    from .models.spectral import periodic_spectrum
 
     H, W = x.shape[-2:]
     B = x.shape[0]
     dev = levels[0].coef.device
-    y = _periodic_component(x.to(torch.float64).to(dev))
-    y = y - y.mean((-2, -1), keepdim=True)
-    P = (torch.fft.rfft2(y).abs() ** 2).sum(1) / (H * W)  # (B, H, Wr)
+    Y = periodic_spectrum(x.to(dev))
+    Y[..., 0, 0] = 0  # the mean
+    P = _abs2(Y).sum(1) / (H * W)  # (B, H, Wr)
     grid = _grid((H, W), dev)
     f = _radial_frequency((H, W), grid)
     wcol = half_weights(W, dev)
     rings = [((f > 0.5 * j / 16) & (f <= 0.5 * (j + 1) / 16)) for j in range(16)]
     rings = torch.stack([m for m in rings if bool(m.any())]).to(torch.float64) * wcol  # (nb, H, Wr)
     octaves = _octave_masks((H, W), grid)
+    # Weights, gains and masks depend on the frequency only through |f|: every power is first
+    # averaged over the frequencies of one |f| (the masks summed), a few times fewer values.
+    f, inv = torch.unique(f.flatten(), return_inverse=True)
+    f = f[None]  # (1, R): a "grid" of the distinct |f|
+    wsum = f.new_zeros(f.shape).index_add_(-1, inv, wcol.expand(H, -1).flatten()[None])
 
-    def radial(Q, masks):  # (B, H, Wr) -> (B, n) mean power per mask
+    def by_radius(Q, mean=True):  # (..., H, Wr) -> (..., 1, R)
+        out = Q.new_zeros(*Q.shape[:-2], *f.shape).index_add_(-1, inv, (Q * wcol if mean else Q).flatten(-2)[..., None, :])
+        return out / wsum if mean else out
+
+    rings, octaves = by_radius(rings, False), by_radius(octaves, False)
+
+    def radial(Q, masks):  # (B, 1, R) -> (B, n) mean power per mask
         return torch.einsum("bhw,nhw->bn", Q, masks) / masks.sum((-2, -1))
 
     def db(v):
         return 10 * torch.log10(v.clamp_min(1e-30))
 
+    P = by_radius(P)
     target, target_oct = db(radial(P, rings)), radial(P, octaves)
-    dens = _level_densities(levels, (H, W), grid, trace=True)
+    dens = [by_radius(d) for d in _level_densities(levels, (H, W), grid, trace=True)]
     best = torch.full((B,), math.inf, dtype=torch.float64, device=dev)
     choice = torch.zeros(B, dtype=torch.float64, device=dev)
     gains = torch.zeros(B, octaves.shape[0], dtype=torch.float64, device=dev)
     interp = _gain_interp(f, octaves.shape[0])
     for c in torch.as_tensor(candidates, dtype=torch.float64, device=dev):
-        rho = _weights(len(levels), (H, W), c.expand(B), grid)
+        rho = _weights(len(levels), (H, W), c.expand(B), grid, f)
         model = sum(r * d for r, d in zip(rho, dens))
         g = torch.zeros_like(gains)
         if calibrate:
