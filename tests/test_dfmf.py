@@ -1,3 +1,5 @@
+import os
+import signal
 import struct
 
 import numpy as np
@@ -107,6 +109,79 @@ def test_colour_models_round_trip(btf, tmp_path, model):
     assert err <= (3e-5 if model == 10 else 2e-6) * float(truth.abs().max()), err
 
 
+@pytest.mark.parametrize("model", sorted(COLOR_MODELS))
+def test_cpu_decoder_matches_the_torch_products(btf, tmp_path, monkeypatch, model):
+    """The CPU decoder (numpy BLAS, column blocks, worker threads) against torch.mm, on every
+    colour model, with ragged blocks and row chunks, several workers, the cosine flag, strides."""
+    from torchbtf.data import dfmf
+
+    path = tmp_path / "m.btf"
+    save_dfmf(btf, path, components=[12, 5, 3], color_model=model, dtype=torch.float32, cosine=model in (1, 3, 9))
+    monkeypatch.setattr(dfmf, "_BLOCK", 40)  # 96 pixels: blocks of 40, 40 and 16
+    monkeypatch.setattr(dfmf, "_ROWS", 5)  # 12 images: chunks of 5, 5 and 2
+    monkeypatch.setattr(dfmf, "_MIN_SPLIT", 0)
+    ours, ref = DFMFSource(path), DFMFSource(path)
+    ref.cpu_backend = "torch"
+    k = torch.randperm(12, generator=torch.Generator().manual_seed(0))
+    v, l = k // 4, k % 4
+    for workers in (1, 3):  # the calling thread alone (torch's mix kernels), or 3 workers (numpy's)
+        monkeypatch.setattr(dfmf, "_workers", lambda w=workers: w)
+        for stride in (1, 3):
+            want = ref.read_to(v, l, torch.device("cpu"), stride)
+            got = ours.read_to(v, l, torch.device("cpu"), stride)
+            assert got.shape == want.shape == (12, 3, -(-8 // stride), -(-12 // stride)) and got.is_contiguous()
+            torch.testing.assert_close(got, want, atol=2e-6 * float(want.abs().max()), rtol=0)
+    assert ("cpu", "n3") in ours._cache and ("cpu", "f") not in ours._cache  # torch.mm's factors unused
+
+
+def test_cpu_results_are_reused_only_once_dropped(btf, tmp_path):
+    path = tmp_path / "r.btf"
+    save_dfmf(btf, path, components=6, dtype=torch.float32)
+    src = DFMFSource(path)
+    v, l, w = torch.tensor([0, 2, 1]), torch.tensor([3, 0, 1]), torch.tensor([1, 1, 2])
+    a = src.read(v, l)
+    first = a.clone()
+    view = src.read(v, w)[1]  # a view keeps its whole batch alive
+    kept = view.clone()
+    b = src.read(w, l)
+    assert len({a.data_ptr(), view.data_ptr() - view.storage_offset() * 4, b.data_ptr()}) == 3
+    ptr = b.data_ptr()
+    del b
+    c = src.read(v, l)  # b's memory, b being gone: the same pixels as a fresh decode
+    assert c.data_ptr() == ptr and torch.equal(c, first)
+    assert src.read(v[:2], l[:2]).data_ptr() != ptr  # another shape: a fresh array
+    assert torch.equal(a, first) and torch.equal(view, kept)
+
+
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+@pytest.mark.filterwarnings("ignore:This process .* is multi-threaded:DeprecationWarning")
+def test_worker_threads_are_made_anew_in_a_forked_child(btf, tmp_path, monkeypatch):
+    """A DataLoader-style fork after a threaded decode: the child's pool has no threads left."""
+    from torchbtf.data import dfmf
+
+    path = tmp_path / "f.btf"
+    save_dfmf(btf, path, components=6, dtype=torch.float32)
+    monkeypatch.setattr(dfmf, "_MIN_SPLIT", 0)
+    monkeypatch.setattr(dfmf, "_BLOCK", 16)
+    monkeypatch.setattr(dfmf, "_workers", lambda: 2)
+    src = DFMFSource(path)
+    want = src.read(torch.tensor([0, 1]), torch.tensor([2, 3])).clone()
+    parent_pool = dfmf._pool(2)
+    pid = os.fork()
+    if pid == 0:  # pragma: no cover - the child reports through its exit status
+        ok = False
+        signal.alarm(60)  # a hang (work queued to threads that are gone) ends the child, not the suite
+        try:
+            # The parent's pool may not run anything here (its idle count says threads that the
+            # fork did not copy): the child gets its own.
+            ok = torch.equal(src.read(torch.tensor([0, 1]), torch.tensor([2, 3])), want)
+            ok = ok and dfmf._pool(2) is not parent_pool
+        finally:
+            os._exit(0 if ok else 1)
+    _, status = os.waitpid(pid, 0)
+    assert os.waitstatus_to_exitcode(status) == 0
+
+
 def test_truncation_keeps_the_leading_components(btf, tmp_path):
     x = btf.to_tensor().reshape(12, -1)
     errs = []
@@ -152,11 +227,13 @@ def test_lazy_decode_batches_subsets_and_consumers(btf, tmp_path):
     assert lazy.is_lazy and lazy.dtype == torch.float32 and lazy.encoding == "linear"
     full = lazy.to_tensor()
     v, l = torch.tensor([2, 0, 1, 2]), torch.tensor([3, 1, 1, 0])
-    torch.testing.assert_close(lazy.read_pairs(v, l), full[v, l], atol=0, rtol=0)
-    torch.testing.assert_close(lazy.view_stack(1), full[1], atol=0, rtol=0)
+    # Batches of other sizes: equal up to float32 round-off (BLAS sums in a size-dependent order).
+    tol = 1e-6 * float(full.abs().max())
+    torch.testing.assert_close(lazy.read_pairs(v, l), full[v, l], atol=tol, rtol=0)
+    torch.testing.assert_close(lazy.view_stack(1), full[1], atol=tol, rtol=0)
     sub = lazy.subset(views=[2, 0], lights=[3])
     assert sub.is_lazy and sub.shape == (2, 1, 3, 8, 12)
-    torch.testing.assert_close(sub.get(0, 0), full[2, 3], atol=0, rtol=0)
+    torch.testing.assert_close(sub.get(0, 0), full[2, 3], atol=tol, rtol=0)
     # A strided read decodes only the pixels kept, and they are the full decode's.
     for stride in (2, 5):
         part = lazy.read_stored(v, l, stride=stride)
