@@ -37,7 +37,7 @@ from .base import (
     check_texture,
 )
 from .region import StationaryRegion
-from .spectral import half_weights, kl_basis, kl_inverse
+from .spectral import half_weights, kl_basis, kl_forward, kl_inverse
 
 __all__ = [
     "GMRFEstimator",
@@ -139,6 +139,12 @@ class GMRFParams(FactorParams):
         Factor the coefficients were multiplied by to make the model valid.
     spectral : str
         ``"pca2d"``.
+    radial : Tensor ``(B, K, C, C)`` or None
+        Colour band-limit factor: the KL planes are ``M(|f|) Z`` with a real ``C × C`` matrix ``M``
+        at each of the fixed frequencies :data:`torchbtf.models.sar.RADIAL_NODES` (cycles/pixel),
+        interpolated in ``|f|`` (as :class:`torchbtf.models.car.CARParams` ``radial``): the MTF of
+        a band-limited image, which a 3-neighbour GMRF cannot follow, and the planes' coherence
+        per ring, which independent planes lack. None: no factor (files written before it).
 
     Examples
     --------
@@ -155,6 +161,7 @@ class GMRFParams(FactorParams):
     basis: torch.Tensor | None = None
     shrink: torch.Tensor | None = None
     spectral: str = "pca2d"
+    radial: torch.Tensor | None = None
 
     def __post_init__(self):
         _check_support(self.support)
@@ -172,6 +179,11 @@ class GMRFParams(FactorParams):
             raise ValueError(f"basis must be ({B}, {C}, {C}), got {tuple(self.basis.shape)}")
         if self.spectral != "pca2d":
             raise ValueError(f"GMRF params support spectral='pca2d' only, got {self.spectral!r}")
+        if self.radial is not None:
+            from .sar import RADIAL_NODES
+
+            if tuple(self.radial.shape) != (B, len(RADIAL_NODES), C, C):
+                raise ValueError(f"radial must be ({B}, {len(RADIAL_NODES)}, {C}, {C}), got {tuple(self.radial.shape)}")
 
     @property
     def channels(self) -> int:
@@ -205,8 +217,18 @@ class GMRFParams(FactorParams):
         return {"min_denominator": mn, "min_abs_det": mn, "cond": cond}
 
     def spectral_density(self, size) -> torch.Tensor:
-        """``S(ω) = σ² / denominator`` of the decorrelated planes, ``(B, C, H, W//2+1)`` float64."""
-        return self.sigma2.to(torch.float64)[..., None, None] / self.denominator(size)
+        """Power spectral density of each KL plane, ``(B, C, H, W//2+1)`` float64: ``σ² / denominator``,
+        and with the band-limit factor ``M`` the diagonal of ``M diag(σ² / denominator) Mᵀ``."""
+        S = self.sigma2.to(torch.float64)[..., None, None] / self.denominator(size)
+        M = _band_matrix(self.radial, size)
+        return S if M is None else torch.einsum("bhwij,bjhw->bihw", M ** 2, S)
+
+
+def _band_matrix(radial: torch.Tensor | None, size) -> torch.Tensor | None:
+    """The colour band-limit factor ``M (B, H, W//2+1, C, C)`` on the rfft half grid of ``size`` (or None)."""
+    from .car import _radial_filter
+
+    return _radial_filter(radial, tuple(size), half=True)
 
 
 # ---------------------------------------------------------------------------- estimation
@@ -312,7 +334,8 @@ def calibrate_sigma2(coef: torch.Tensor, support: Support, size, target: torch.T
     The pseudo-likelihood ``σ̂²`` is the conditional variance, which fixes the field variance
     only for a well-specified model; a shrunk (stabilized) fit has the shape of the shrunk
     model and the conditional variance of the unshrunk one (measured on real textures:
-    0.06–0.7× the sample variance, docs/real_textures.md).
+    0.06–0.7× the sample variance, docs/real_textures.md). With the band-limit factor the
+    estimator scales the factor instead (``_colour_scale``).
     """
     H, W = check_size(size)
     den = gmrf_denominator(coef, support, (H, W))  # (B, C, H, W//2+1)
@@ -348,8 +371,18 @@ class GMRFEstimator(nn.Module):
         at most 12 offsets within radius 8, model at most this many bytes). Default None: the
         fixed default above (measured: no better on docs/real_textures.md).
     calibrate : bool
-        Set ``σ²`` so that the implied variance of every KL plane (on the fit lattice up to
-        128², DC excluded) equals its sample variance exactly (:func:`calibrate_sigma2`).
+        Set ``σ²`` so that the implied variance of every KL plane (on the fit lattice up to 128²,
+        DC excluded) equals its sample variance exactly (:func:`calibrate_sigma2`); with the
+        band-limit factor (which correlates the KL planes) one amplitude per colour plane folded
+        into the factor makes every colour plane's exact instead.
+    band_limit : bool
+        Fit the colour band-limit factor ``params.radial`` (images of at least 16²; default): a
+        matrix per ring of :func:`torchbtf.metrics.power_spectrum_distance` (and the corners)
+        that makes the model's ring cross-spectra of the KL planes those of their periodic
+        components (:func:`torchbtf.models.car.fit_colour_band`, as the CAR's), before the
+        variance calibration. A 3-neighbour GMRF's density is nearly flat; a blurred or
+        upsampled image loses 30-90 dB towards Nyquist (measured without it: 7-21 dB median
+        spectrum distance, docs/real_textures.md).
 
     Shape:
         ``forward(x)``: ``x (B, C, H, W)`` → :class:`GMRFParams` batched over B, in x's dtype.
@@ -363,7 +396,7 @@ class GMRFEstimator(nn.Module):
 
     def __init__(self, support: Support | None = None, spectral: str = "pca2d", stabilize: bool = False,
                  tol: float = DEFAULT_TOL, calibrate: bool = True,
-                 support_bytes: int | None = None):
+                 support_bytes: int | None = None, band_limit: bool = True):
         super().__init__()
         if spectral != "pca2d":
             raise ValueError(f"GMRF supports spectral='pca2d' only (a per-plane LS fit of a 3D GMRF is "
@@ -375,6 +408,7 @@ class GMRFEstimator(nn.Module):
         self.support, self.spectral, self.stabilize, self.tol = support, spectral, stabilize, float(tol)
         self.calibrate = bool(calibrate)
         self.support_bytes = support_bytes
+        self.band_limit = bool(band_limit)
 
     def _support_for(self, C: int, x: torch.Tensor | None = None) -> Support:
         if self.support is None and x is not None and self.support_bytes and min(x.shape[-2:]) >= 16:
@@ -417,16 +451,51 @@ class GMRFEstimator(nn.Module):
             # σ² must be the residual variance of the shrunk coefficients.
             G, offs = fit["gram"], support.spatial_offsets()
             sigma2 = _residual_variance(coef, support, G, offs, fit["n"])
+        radial = None
+        if getattr(self, "band_limit", False) and min(x.shape[-2:]) >= 16:
+            radial = _fit_band(x, mean, basis, coef, sigma2, support)
         if self.calibrate:
-            target = _kl_variances(x, mean, basis)
             grid = (min(x.shape[-2], CHECK_GRID[0]), min(x.shape[-1], CHECK_GRID[1]))
-            sigma2 = calibrate_sigma2(coef, support, grid, target, sigma2)
+            if radial is None:
+                sigma2 = calibrate_sigma2(coef, support, grid, _kl_variances(x, mean, basis), sigma2)
+            else:  # the factor correlates the KL planes: the colour planes' variances, folded into it
+                radial = _colour_scale(radial, coef, sigma2, support, basis, grid,
+                                       x.to(torch.float64).var((-2, -1), correction=0))
         dt = x.dtype
         return GMRFParams(coef=coef.to(dt), sigma2=sigma2.to(dt), mean=mean.to(dt), support=support,
-                          basis=basis.to(dt), shrink=shrink.to(dt), spectral=self.spectral)
+                          basis=basis.to(dt), shrink=shrink.to(dt), spectral=self.spectral,
+                          radial=None if radial is None else radial.to(dt))
 
     def extra_repr(self) -> str:
         return f"spectral={self.spectral!r}, stabilize={self.stabilize}, tol={self.tol:g}, support={self.support!r}"
+
+
+def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor, coef: torch.Tensor,
+              sigma2: torch.Tensor, support: Support) -> torch.Tensor:
+    """The colour band-limit factor ``(B, K, C, C)`` of the KL planes (``GMRFEstimator(band_limit)``)."""
+    from .car import fit_colour_band
+    from .sar import BAND_GRID
+
+    H, W = x.shape[-2:]
+    raw = kl_forward(x.to(torch.float64), mean.to(torch.float64), basis.to(torch.float64))
+    bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
+    den = gmrf_denominator(coef, support, bgrid)
+    F = torch.diag_embed((sigma2.to(torch.float64)[..., None, None] / den).sqrt().permute(0, 2, 3, 1))
+    return fit_colour_band(raw, F.to(torch.complex128))
+
+
+def _colour_scale(radial: torch.Tensor, coef: torch.Tensor, sigma2: torch.Tensor, support: Support, basis: torch.Tensor,
+                  size, target: torch.Tensor) -> torch.Tensor:
+    """``radial`` with one amplitude per *colour* plane folded in (``M → Uᵀ D U M``) so that every
+    colour plane's implied variance (on the ``size`` lattice, DC excluded) is ``target`` exactly."""
+    H, W = size
+    S = sigma2.to(torch.float64)[..., None, None] / gmrf_denominator(coef, support, (H, W)) * half_weights(W, coef.device)
+    S[..., 0, 0] = 0
+    U = basis.to(torch.float64)
+    UM = torch.einsum("bci,bhwij->bhwcj", U, _band_matrix(radial, (H, W)))
+    implied = torch.einsum("bhwcj,bjhw->bc", UM ** 2, S) / (H * W)
+    d = torch.where(target > 0, (target / implied.clamp_min(1e-300)).sqrt(), torch.ones_like(implied))
+    return torch.einsum("bci,bc,bcj,bkjl->bkil", U, d, U, radial.to(torch.float64))
 
 
 # ---------------------------------------------------------------------------- synthesis
@@ -434,7 +503,8 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
                     tol: float = DEFAULT_TOL / 10, noise: torch.Tensor | None = None) -> torch.Tensor:
     """Draw one GMRF field per batch entry on the ``H × W`` torus by FFT (functional core).
 
-    ``Y = IFFT(sqrt(S) · FFT(ε)) `` per decorrelated plane, then the KL back-transform.
+    ``Y = IFFT(sqrt(S) · FFT(ε)) `` per decorrelated plane (the DC term dropped: the field's mean
+    is ``params.mean``), then the KL back-transform.
 
     Shape:
         returns ``(B, C, H, W)`` in ``params.dtype``; ``noise`` (optional) is the white unit
@@ -460,7 +530,12 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
         noise = torch.randn(B, C, H, W, generator=generator, dtype=dt, device=dev)
     elif tuple(noise.shape) != (B, C, H, W):
         raise ValueError(f"noise must be ({B}, {C}, {H}, {W}), got {tuple(noise.shape)}")
-    z = torch.fft.irfft2(torch.fft.rfft2(noise.to(dt)) * filt, s=(H, W))
+    Z = torch.fft.rfft2(noise.to(dt)) * filt
+    Z[..., 0, 0] = 0  # DC: the mean's (what the calibration excludes); a near-unit-root fit's DC gain is huge
+    M = _band_matrix(params.radial, (H, W))
+    if M is not None:  # the colour band-limit factor mixes the KL planes per frequency
+        Z = torch.einsum("bhwij,bjhw->bihw", M.to(Z.real.dtype).to(Z.dtype), Z)
+    z = torch.fft.irfft2(Z, s=(H, W))
     if params.basis is not None:
         return kl_inverse(z, params.mean, params.basis)
     return z + params.mean.to(dt)[..., None, None]
