@@ -263,3 +263,19 @@ def test_plane_scale_calibrates_each_plane_of_a_blurred_photograph():
     assert MultiscaleParams.from_state(tensors, meta).scale is None
     with pytest.raises(ValueError, match="scale"):
         MultiscaleParams(p.levels, "sar", "coherent", p.crossover, p.gains, -p.scale)
+
+
+def test_diagonal_and_trace_densities_are_those_of_the_full_density():
+    """The cheap paths (diagonal only, trace only) against the full blended C × C density."""
+    from torchbtf.multiscale import _grid, _level_densities
+
+    x = builtin_texture(size=48).repeat(2, 1, 1, 1)
+    x[1] = x[1].flip(-1).roll(7, -2)
+    p = MultiscaleModel(levels=3, stabilize=True).fit(x)
+    S = coherent_spectral_density(p.levels, (40, 36), p.crossover, p.gains)
+    D = coherent_spectral_density(p.levels, (40, 36), p.crossover, p.gains, diagonal=True)
+    assert D.shape == (2, 3, 40, 19) and not D.is_complex()
+    assert torch.allclose(D, torch.diagonal(S, dim1=1, dim2=2).real.permute(0, 3, 1, 2), rtol=1e-10, atol=0)
+    grid = _grid((40, 36), torch.device("cpu"))
+    for full, tr in zip(_level_densities(p.levels, (40, 36), grid), _level_densities(p.levels, (40, 36), grid, trace=True)):
+        assert torch.allclose(tr, torch.diagonal(full, dim1=1, dim2=2).real.sum(-1), rtol=1e-10, atol=0)
