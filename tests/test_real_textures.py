@@ -62,13 +62,20 @@ def test_periodic_field_keeps_its_spectral_peak():
 
 
 def test_ill_posed_input_names_the_plane_and_the_cause():
-    # A colour plane that is (up to rounding) a smooth function of another: its variance cannot
-    # be reached by the fitted filter's colour coupling with any positive noise.
+    # A colour plane that is (up to rounding) a smooth function of another: with per-component
+    # band gains (or none) its variance cannot be reached by the fitted filter's colour coupling
+    # with any positive noise.
     x = real_texture("coffee", "blur", size=96)
-    with pytest.raises(UnstableModelError, match=r"image 0 plane \d: the variance cannot be calibrated"):
-        SAREstimator()(x)
-    p = SAREstimator(stabilize=True)(x)  # documented shrink instead
-    assert float(p.shrink) < 1 and p.info["shrunk_to_calibrate"] == [True]
+    for opts in ({"band_form": "gains"}, {"band_limit": False}):
+        with pytest.raises(UnstableModelError, match=r"image 0 plane \d: the variance cannot be calibrated"):
+            SAREstimator(**opts)(x)
+        p = SAREstimator(stabilize=True, **opts)(x)  # documented shrink instead
+        assert float(p.shrink) < 1 and p.info["shrunk_to_calibrate"] == [True]
+        assert p.info["calibration_error"][0] < 1e-9
+    # The default colour matrix factor calibrates each plane by one amplitude in its rows: always
+    # feasible, no shrink.
+    p = SAREstimator()(x)
+    assert float(p.shrink) == 1 and "shrunk_to_calibrate" not in p.info
     assert p.info["calibration_error"][0] < 1e-9
 
 

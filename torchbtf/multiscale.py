@@ -56,6 +56,12 @@ MODES = ("coherent", "independent")
 # Candidate crossovers [cycles per pixel of a level's own lattice], chosen per image at fit time
 # (select_crossover); 0 = the finest level alone. benchmarks/multiscale.py measures them.
 CROSSOVERS = (0.0, 1 / 32, 1 / 16, 1 / 8, 1 / 4)
+# Coherent SAR levels fit per-component band gains (SAREstimator band_form="gains", 240 B per
+# colour level), not the single SAR's colour matrices (612 B): matrices on every level gave models
+# up to 5088 B; on the finest level only (its support within 760 B) 4011 B and median spectrum
+# distances 1.04 / 1.21 / 1.98 / 0.97 dB against 1.21 / 1.24 / 2.40 / 1.56, but one 4-draw std
+# at 0.898x (coffee JPEG; 32 draws: 1.015x) and octave powers up to 1.09 dB off the crop's
+# (docs/real_textures.md).
 
 
 @dataclasses.dataclass(frozen=True)
@@ -155,14 +161,24 @@ def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False
     times finer. Exact for any size (no resampling of a coarse grid). ``trace``: only the real
     trace ``(B, h, w)``; ``diagonal``: only the real diagonal ``(B, C, h, w)``.
     """
-    from .models.sar import _abs2, _radial_power, _rotate, _rotated_inverse
+    from .models.sar import (
+        _abs2,
+        _apply_radial,
+        _colour_matrix,
+        _radial_power,
+        _rotate,
+        _rotated_inverse,
+    )
 
     rad = getattr(p, "radial", None)
-    U = None if rad is None else p.radial_basis
+    matrix = rad is not None and rad.dim() == 4  # a C × C matrix per ring (else per-component gains)
+    U = None if rad is None or matrix else p.radial_basis
     f = _radial_frequency(size, grid)
 
     def finish(F, det, rows):
-        if rad is not None:  # the level's band-limit factor, at its own frequency d f
+        if matrix:  # the level's band-limit factor, at its own frequency d f
+            F = _apply_radial(F, _colour_matrix(rad, d * f[rows]))
+        elif rad is not None:
             F.mul_(_radial_power(rad, d * f[rows])[:, :, None])
             if U is not None:
                 F = _rotate(U.to(torch.float64), F)
@@ -172,7 +188,7 @@ def _dilated_density(p, size: tuple[int, int], d: int, grid, trace: bool = False
             return _abs2(F).sum((1, 2) if trace else 2)
         return (F[:, :, None] * F[:, None].conj()).sum(3)  # F F^H
 
-    # F = B M Λ^{-1} Σ^{1/2}, M = U diag(sqrt g) Uᵀ: Uᵀ and Σ^{1/2} folded into the adjugate's
+    # F = B M Λ^{-1} Σ^{1/2}; for gains M = U diag(sqrt g) Uᵀ: Uᵀ and Σ^{1/2} folded into the adjugate's
     # windows (sar._rotated_inverse), then one row scaling and real C × C products, in
     # cache-sized blocks of rows.
     return _rotated_inverse(p.coef, p.support, size, U, p.sigma2.to(torch.float64).sqrt(), d, grid, reduce=finish)
@@ -521,7 +537,8 @@ class MultiscaleModel:
         plane that makes each plane's variance at the training size exactly the image's
         (:func:`plane_scale`).
     **options
-        Passed to each level's estimator (support, method, stabilize, ...).
+        Passed to each level's estimator (support, method, stabilize, ...). Coherent SAR: the
+        levels fit per-component band gains (``band_form="gains"``) unless told otherwise.
 
     Shape:
         ``fit(x (B, C, H, W)) -> MultiscaleParams``; ``sample(params, (H, W)) -> (B, C, H, W)``.
@@ -552,6 +569,8 @@ class MultiscaleModel:
         self.mode = mode
         self.crossover = None if crossover is None else float(crossover)
         self.calibrate = bool(calibrate)
+        if factor == "sar" and mode == "coherent":  # (module constant above: within 4 kB)
+            options = {"band_form": "gains", **options}
         self.models: list[FactorModel] = [factor_model(factor, synthesizer_options, **options) for _ in range(levels)]
         self.cache_size = int((synthesizer_options or {}).get("cache_size", 8))
         self._cache: OrderedDict = OrderedDict()

@@ -30,7 +30,7 @@ from .base import (
     check_texture,
 )
 from .region import StationaryRegion
-from .spectral import kl_basis, kl_inverse, periodic_component
+from .spectral import _radial_filter, fit_colour_band, kl_basis, kl_inverse
 
 __all__ = [
     "CAREstimator",
@@ -248,32 +248,6 @@ def _det_grid(coef: torch.Tensor, support: Support, size=CHECK_GRID):
 def _validity(coef: torch.Tensor, support: Support, size=CHECK_GRID) -> tuple[torch.Tensor, torch.Tensor]:
     """``min_t |det B_t|`` on the grid of ``size`` and the recursion's spectral radius, each ``(B,)``."""
     return _det_grid(coef, support, size)(1.0), _spectral_radius(coef, support)
-
-
-def _radial_filter(radial: torch.Tensor | None, size, half: bool = False) -> torch.Tensor | None:
-    """The colour band-limit factor ``M(|f|)`` on the grid of ``size``: real ``(B, H, W, C, C)``
-    (``W // 2 + 1`` columns with ``half``), or None.
-
-    ``radial (B, K, C, C)`` holds ``M`` at :data:`torchbtf.models.sar.RADIAL_NODES`; in between it
-    is interpolated linearly in ``|f|`` (a convex combination: ``M S Mᵀ`` stays a density) and held
-    constant outside, as :func:`torchbtf.models.sar.radial_gain` does for the SAR's gains.
-    """
-    if radial is None:
-        return None
-    from .sar import RADIAL_RINGS
-
-    H, W = size
-    dev = radial.device
-    K = radial.shape[1]
-    f1 = torch.fft.fftfreq(H, dtype=torch.float64, device=dev)
-    f2 = (torch.fft.rfftfreq if half else torch.fft.fftfreq)(W, dtype=torch.float64, device=dev)
-    f = torch.sqrt(f1[:, None] ** 2 + f2[None, :] ** 2)
-    pos = (f * (2 * RADIAL_RINGS) - 0.5).clamp(0, K - 1)
-    lo = pos.floor().long().clamp(max=K - 1)
-    hi = (lo + 1).clamp(max=K - 1)
-    t = (pos - lo)[None, :, :, None, None]
-    R = radial.to(torch.float64)
-    return R[:, lo] * (1 - t) + R[:, hi] * t
 
 
 def _fejer(n: int, L: int, device) -> torch.Tensor:
@@ -764,76 +738,6 @@ class CAREstimator(nn.Module):
 
     def extra_repr(self) -> str:
         return f"spectral={self.spectral!r}, stabilize={self.stabilize}, tol={self.tol:g}, support={self.support!r}"
-
-
-def _sym_sqrt(A: torch.Tensor, inverse: bool = False) -> torch.Tensor:
-    """``A^{±1/2}`` of symmetric PSD ``(..., C, C)`` (eigenvalues floored at 1e-12 of the largest).
-
-    Normalised by the trace first (eigh of a badly scaled matrix may not converge)."""
-    tr = torch.diagonal(A, dim1=-2, dim2=-1).sum(-1).abs().clamp_min(1e-300)[..., None, None]
-    e, V = torch.linalg.eigh(torch.nan_to_num(0.5 * (A + A.transpose(-1, -2)) / tr))
-    e = e.clamp_min(1e-12 * e.amax(-1, keepdim=True).clamp_min(1e-300))
-    return (V * (e.rsqrt() if inverse else e.sqrt())[..., None, :]) @ V.transpose(-1, -2) * tr.rsqrt().pow(1 if inverse else -1)
-
-
-def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8) -> torch.Tensor:
-    """The colour band-limit factor ``radial (B, K, C, C)`` of a model with synthesis filter ``Fm``.
-
-    ``raw (B, C, H, W)``: the zero-mean training planes; ``Fm``: the model's synthesis filter
-    ``F`` (``F Fᴴ`` its density) on the rfft half grid of the band grid
-    ``(min(H, 96), min(W, 96))``, complex ``(B, h, wr, C, C)``.
-
-    Per ring of :func:`torchbtf.models.sar._ring_index` (the metric's 16 rings and the corners) the
-    target ``T_k`` is the ring mean of the real cross-periodogram ``Re(Ẑ_i Ẑ_j*) / N`` of the
-    planes' periodic components plus, in the lowest ring, the share
-    :data:`torchbtf.models.sar.BAND_SMOOTH_SHARE` of the crop's smooth-part covariance (as the
-    SAR's gains). Fixed point on the node matrices: ``M_k ← X_k M_k`` with ``X_k`` the
-    symmetric solution of ``X S_k X = T_k`` (``S_k``: the ring mean of ``M F Fᴴ Mᵀ``,
-    ``X = S^{-1/2}(S^{1/2} T S^{1/2})^{1/2} S^{-1/2}``), exact for a density constant over a ring.
-    The estimators then fold one amplitude per plane into the rows (the exact variance).
-    """
-    from .sar import (
-        BAND_GRID,
-        BAND_SMOOTH_SHARE,
-        RADIAL_NODES,
-        _radial_freq,
-        _ring_index,
-    )
-
-    B, C, H, W = raw.shape
-    K = len(RADIAL_NODES)
-    raw = raw.to(torch.float64)
-    z = periodic_component(raw)
-    z = z - z.mean((-2, -1), keepdim=True)
-
-    def ring_means(P, size):  # P (B, h, wr, C, C) on the rfft half grid of size -> (B, K, C, C), weights
-        idx, wt = _ring_index(_radial_freq(size, P.device), size[1])
-        ok = idx >= 0
-        i, ww = idx[ok], wt[ok]
-        wsum = torch.zeros(K, dtype=torch.float64, device=P.device).index_add_(0, i, ww)
-        sums = torch.zeros(P.shape[0], K, *P.shape[-2:], dtype=torch.float64, device=P.device)
-        sums.index_add_(1, i, P[:, ok] * ww[None, :, None, None])
-        return sums / wsum.clamp_min(1e-300)[None, :, None, None], wsum
-
-    Z = torch.fft.rfft2(z)
-    T, tw = ring_means(torch.einsum("bihw,bjhw->bhwij", Z, Z.conj()).real / (H * W), (H, W))
-    smooth = (torch.einsum("bihw,bjhw->bij", raw, raw) - torch.einsum("bihw,bjhw->bij", z, z)) / (H * W)
-    T[:, 0] += BAND_SMOOTH_SHARE * smooth * (H * W) / tw[0].clamp_min(1e-300)
-    bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
-    valid = (tw > 0) & (ring_means(torch.zeros(1, bgrid[0], bgrid[1] // 2 + 1, 1, 1, dtype=torch.float64,
-                                               device=raw.device), bgrid)[1] > 0)
-    Rt = T.new_zeros(B, K, C, C) + torch.eye(C, dtype=torch.float64, device=T.device)
-    for _ in range(iters):
-        G = _radial_filter(Rt, bgrid, half=True).to(Fm.dtype) @ Fm
-        S, _ = ring_means((G @ G.conj().transpose(-1, -2)).real, bgrid)
-        Sh, Si = _sym_sqrt(S), _sym_sqrt(S, inverse=True)
-        X = Si @ _sym_sqrt(Sh @ T @ Sh) @ Si
-        Rt = torch.where(valid[None, :, None, None], X @ Rt, Rt)
-    if not bool(valid.all()):  # rings with no frequency (small images): the nearest fitted node's
-        k = torch.arange(K, device=Rt.device)
-        vk = k[valid]
-        Rt = Rt[:, vk[(k[:, None] - vk[None, :]).abs().argmin(1)]] if vk.numel() else torch.eye(C).expand_as(Rt)
-    return Rt
 
 
 def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, coef: torch.Tensor,

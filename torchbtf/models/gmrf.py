@@ -37,7 +37,14 @@ from .base import (
     check_texture,
 )
 from .region import StationaryRegion
-from .spectral import half_weights, kl_basis, kl_forward, kl_inverse
+from .spectral import (
+    _radial_filter,
+    fit_colour_band,
+    half_weights,
+    kl_basis,
+    kl_forward,
+    kl_inverse,
+)
 
 __all__ = [
     "GMRFEstimator",
@@ -226,8 +233,6 @@ class GMRFParams(FactorParams):
 
 def _band_matrix(radial: torch.Tensor | None, size) -> torch.Tensor | None:
     """The colour band-limit factor ``M (B, H, W//2+1, C, C)`` on the rfft half grid of ``size`` (or None)."""
-    from .car import _radial_filter
-
     return _radial_filter(radial, tuple(size), half=True)
 
 
@@ -379,7 +384,7 @@ class GMRFEstimator(nn.Module):
         Fit the colour band-limit factor ``params.radial`` (images of at least 16²; default): a
         matrix per ring of :func:`torchbtf.metrics.power_spectrum_distance` (and the corners)
         that makes the model's ring cross-spectra of the KL planes those of their periodic
-        components (:func:`torchbtf.models.car.fit_colour_band`, as the CAR's), before the
+        components (:func:`torchbtf.models.spectral.fit_colour_band`, as the CAR's), before the
         variance calibration. A 3-neighbour GMRF's density is nearly flat; a blurred or
         upsampled image loses 30-90 dB towards Nyquist (measured without it: 7-21 dB median
         spectrum distance, docs/real_textures.md).
@@ -473,7 +478,6 @@ class GMRFEstimator(nn.Module):
 def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor, coef: torch.Tensor,
               sigma2: torch.Tensor, support: Support) -> torch.Tensor:
     """The colour band-limit factor ``(B, K, C, C)`` of the KL planes (``GMRFEstimator(band_limit)``)."""
-    from .car import fit_colour_band
     from .sar import BAND_GRID
 
     H, W = x.shape[-2:]

@@ -3,8 +3,9 @@
 ``Y_{r,i} = Σ_j Σ_{s ∈ I^{ij}} a_{s,i,j} Y_{r⊕s,j} + e_{r,i}`` on a torus, ``e_{r,i} ~ N(0, σ_i)``
 independent. In the DFT domain (torch's convention) ``Λ_t Ỹ_t = ẽ_t`` with
 ``Λ_t[i, j] = δ_ij − Σ_s a_{s,i,j} exp(+i ω_st)``; synthesis is ``Ỹ_t = Λ_t^{-1} Σ^{1/2} ε̃_t``,
-optionally times a radial band-limit factor ``M(|f|)`` (the MTF of a band-limited image, per
-colour component: :class:`SARParams` ``radial``, fitted by :class:`SAREstimator` ``band_limit``).
+optionally times a radial band-limit factor ``M(|f|)`` (the MTF of a band-limited image and the
+planes' coherence: a real ``C × C`` matrix per ring, :class:`SARParams` ``radial``, fitted by
+:class:`SAREstimator` ``band_limit``).
 
 Estimation:
 
@@ -41,8 +42,14 @@ from .base import (
     check_texture,
 )
 from .region import StationaryRegion, check_grid, min_abs
+from .spectral import (
+    fit_colour_band,
+    kl_basis,
+    kl_forward,
+    kl_inverse,
+    periodic_component,
+)
 from .spectral import half_weights as _half_weights
-from .spectral import kl_basis, kl_forward, kl_inverse, periodic_component
 
 __all__ = [
     "RADIAL_NODES",
@@ -84,6 +91,15 @@ BAND_GRID = 96
 # 1.23 / 1.20 / 2.08 / 1.49 dB (native/upsample2/blur/jpeg), 1 gave 1.19 / 1.11 / 1.83 / 1.40
 # with two crops' std at 0.89x, 0.5 gives 1.20 / 1.11 / 1.92 / 1.44 with every std in 0.9-1.1.
 BAND_SMOOTH_SHARE = 0.5
+BAND_FORMS = ("matrix", "gains")
+# The colour matrix factor matches the lowest ring (with the smooth share) exactly: on crops whose
+# variance then sits in a handful of frequencies (coffee: half of it at |f| = 1/96) a few draws'
+# std scatters. Measured (benchmarks/real_textures.py, coffee blur/JPEG, 4 seeds): share 0.5 /
+# 0.25 / 0 gave spread 9-10 / 11-13 / 13-30 and worst 4-draw std 0.86 / 0.87 / 0.90x (32 draws:
+# 0.97 / 0.97 / 0.98x). The share steps down these values until every plane's spread (effective
+# number of frequencies, :func:`_spread`) is at least BAND_MIN_SPREAD.
+BAND_MIN_SPREAD = 15.0
+BAND_SHARE_FALLBACK = (0.25, 0.0)
 
 
 # ---------------------------------------------------------------------------- params
@@ -106,16 +122,19 @@ class SARParams(FactorParams):
         Factor the coefficients were multiplied by to make the model valid (``stabilize=True``).
     loglik : Tensor ``(B,)`` or None
         Exact torus log-likelihood of the training image (``method="ml"``).
-    radial : Tensor ``(B, C, K)`` or None
-        Band-limit factor: per colour component ``k`` a radial power gain [dB] at the
-        frequencies :data:`RADIAL_NODES` (cycles/pixel), linear in between, held outside
-        (:func:`radial_gain`). The synthesis filter is ``M(|f|) Λ^{-1} Σ^{1/2}`` with
-        ``M = U diag(sqrt g_k(|f|)) Uᵀ``: the isotropic optical/resampling MTF of a band-limited
-        image (chroma subsampled apart from luminance), which a short SAR support cannot
-        follow. None: no factor.
+    radial : Tensor ``(B, K, C, C)``, ``(B, C, K)`` or None
+        Band-limit factor ``M(|f|)``; the synthesis filter is ``M(|f|) Λ^{-1} Σ^{1/2}``: the
+        isotropic optical/resampling MTF of a band-limited image (chroma subsampled apart from
+        luminance) and the planes' coherence per ring, which a short SAR support cannot follow.
+        ``(B, K, C, C)`` (what :class:`SAREstimator` fits for a colour-coupled support): a real
+        ``C × C`` matrix at each frequency of :data:`RADIAL_NODES` (cycles/pixel), linear in
+        between, held outside (as :class:`~torchbtf.models.car.CARParams` ``radial``; a support
+        with colour coupling). ``(B, C, K)`` (one plane, a diagonal support, and files written
+        before the matrix form): per colour component ``k`` a radial power gain [dB] at those
+        frequencies (:func:`radial_gain`), ``M = U diag(sqrt g_k(|f|)) Uᵀ``. None: no factor.
     radial_basis : Tensor ``(B, C, C)`` or None
-        The orthonormal colour basis ``U`` of ``radial`` (columns: components; the KL basis of
-        the training planes); None: the planes themselves (``M`` diagonal).
+        The orthonormal colour basis ``U`` of gains ``radial (B, C, K)`` (columns: components;
+        the KL basis of the training planes); None: the planes themselves (``M`` diagonal).
     spectral, method : str
     info : dict or None
         Estimator diagnostics (ML: ``converged``, ``iterations`` (Newton steps), ``grad_norm``,
@@ -150,8 +169,16 @@ class SARParams(FactorParams):
             raise ValueError("sigma2 must be positive")
         if self.basis is not None and tuple(self.basis.shape) != (B, C, C):
             raise ValueError(f"basis must be ({B}, {C}, {C}), got {tuple(self.basis.shape)}")
-        if self.radial is not None and tuple(self.radial.shape) != (B, C, len(RADIAL_NODES)):
-            raise ValueError(f"radial must be ({B}, {C}, {len(RADIAL_NODES)}), got {tuple(self.radial.shape)}")
+        K = len(RADIAL_NODES)
+        if self.radial is not None and self.radial.dim() == 4:  # the colour matrix form
+            if tuple(self.radial.shape) != (B, K, C, C):
+                raise ValueError(f"radial must be ({B}, {K}, {C}, {C}) or ({B}, {C}, {K}), got {tuple(self.radial.shape)}")
+            if self.radial_basis is not None:
+                raise ValueError("radial_basis goes with per-component gains radial (B, C, K), not with matrices")
+            if _is_diagonal(self.support) and C > 1:
+                raise ValueError("a matrix radial needs a support with colour coupling (a diagonal filter stays diagonal)")
+        elif self.radial is not None and tuple(self.radial.shape) != (B, C, K):
+            raise ValueError(f"radial must be ({B}, {K}, {C}, {C}) or ({B}, {C}, {K}), got {tuple(self.radial.shape)}")
         if self.radial_basis is not None:
             if self.radial is None or tuple(self.radial_basis.shape) != (B, C, C):
                 raise ValueError(f"radial_basis must be ({B}, {C}, {C}) with radial, got {tuple(self.radial_basis.shape)}")
@@ -400,13 +427,25 @@ def _abs2(x: torch.Tensor) -> torch.Tensor:
     return torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1])
 
 
-def _radial_matrix(radial: torch.Tensor, basis: torch.Tensor | None, f: torch.Tensor):
-    """The radial factor ``M = U diag(sqrt g) Uᵀ`` at frequencies ``f``, for :func:`_apply_radial`.
+def _colour_matrix(radial: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """The matrix factor ``M (B, C, C, *f.shape)`` float64 of ``radial (B, K, C, C)`` at frequencies
+    ``f``: the node matrices interpolated linearly in ``|f|`` (one matmul, :func:`_radial_interp`)."""
+    B, K, C, _ = radial.shape
+    R = radial.to(torch.float64).permute(0, 2, 3, 1).reshape(B * C * C, K)
+    return (R @ _radial_interp(f)).reshape(B, C, C, *f.shape)
 
-    Amplitudes ``sqrt g_k (B, C, *f)`` (``basis`` None: ``M`` is diagonal), else the pair
-    ``(U (B, C, C) float64, sqrt g (B, C, *f))``: ``M`` is never formed (applying it as two
-    real ``C × C`` products is several times cheaper than a per-frequency matrix product).
+
+def _radial_matrix(radial: torch.Tensor, basis: torch.Tensor | None, f: torch.Tensor):
+    """The radial factor ``M`` at frequencies ``f``, for :func:`_apply_radial`.
+
+    Matrices ``radial (B, K, C, C)``: ``M (B, C, C, *f)`` (:func:`_colour_matrix`). Gains
+    ``radial (B, C, K)``, ``M = U diag(sqrt g) Uᵀ``: amplitudes ``sqrt g_k (B, C, *f)`` (``basis``
+    None: ``M`` is diagonal), else the pair ``(U (B, C, C) float64, sqrt g (B, C, *f))``: ``M``
+    is never formed (applying it as two real ``C × C`` products is several times cheaper than a
+    per-frequency matrix product).
     """
+    if radial.dim() == 4:
+        return _colour_matrix(radial, f)
     amp = _radial_power(radial, f)
     if basis is None:
         return amp
@@ -424,6 +463,13 @@ def _rotate(U: torch.Tensor, F: torch.Tensor, transpose: bool = False) -> torch.
 
 def _apply_radial(F: torch.Tensor, R) -> torch.Tensor:
     """``M F`` for a full filter ``F (B, C, C, h, w)`` and :func:`_radial_matrix` ``R``."""
+    if isinstance(R, torch.Tensor) and R.dim() == F.dim():  # a full real M: (M F)_ij = Σ_k M_ik F_kj
+        X = torch.view_as_real(F) if F.is_complex() else F[..., None]
+        M = R.to(X.dtype)[..., None]
+        out = M[:, :, :1] * X[:, None, 0]
+        for k in range(1, F.shape[1]):
+            out.addcmul_(M[:, :, k:k + 1], X[:, None, k])
+        return torch.view_as_complex(out) if F.is_complex() else out[..., 0]
     if isinstance(R, torch.Tensor):  # diagonal M: scale row i
         return F * R[:, :, None].to(F.real.dtype)
     U, amp = R
@@ -1568,18 +1614,31 @@ class SAREstimator(nn.Module):
         Byte budget of the data-driven default support (float32 coefficients plus its JSON);
         ``None``: the fixed default support.
     band_limit : bool
-        Fit the radial band-limit factor ``params.radial`` (images of at least 16²): per colour
-        component (the KL basis of the periodic planes, ``params.radial_basis``; the planes
-        themselves for one plane or a diagonal support) a radial power gain at 17 frequencies
-        (:data:`RADIAL_NODES`: the 16 rings of the spectrum metric and the corners) that makes
-        the model density's ring powers those of the (periodic) training image
-        (:func:`fit_radial_gain`), then the exact per-plane variance calibration; the two are
-        alternated ``BAND_ROUNDS`` times on a grid of at most ``BAND_GRID``². It models the
-        optical or resampling MTF of band-limited images (and JPEG's chroma subsampling), whose
-        steep fall a short support cannot follow: median spectrum distance on the crops of
-        ``benchmarks/real_textures.py`` 1.20 / 1.11 / 1.92 / 1.44 dB (native, upsampled, blurred,
-        JPEG) against 1.67 / 3.71 / 3.65 / 1.85 without (docs/real_textures.md). The model
-        grows by 17 floats per plane plus the basis. ``False``: the SAR alone.
+        Fit the radial band-limit factor ``params.radial`` (images of at least 16²), which models
+        the optical or resampling MTF of band-limited images (and JPEG's chroma subsampling),
+        whose steep fall a short support cannot follow, and the planes' coherence per ring.
+        ``False``: the SAR alone. See ``band_form``.
+    band_form : {"matrix", "gains"}
+        ``"matrix"`` (default; colour images with a colour-coupled support): a real ``C × C``
+        matrix at each of the 17 frequencies :data:`RADIAL_NODES` (the 16 rings of the spectrum
+        metric and the corners), ``params.radial (B, K, C, C)``, whose ring cross-spectra match
+        the periodic planes' real cross-periodogram
+        (:func:`~torchbtf.models.spectral.fit_colour_band`, as the CAR's and GMRF's), then one
+        amplitude per plane folded into its rows: the exact per-plane variance, always feasible
+        (no shrink to calibrate). A share of the crop's smooth part goes into the lowest ring
+        (``BAND_SMOOTH_SHARE``, stepped down where the variance would sit in fewer than
+        ``BAND_MIN_SPREAD`` frequencies: ``info["band_smooth_share"]``). Median spectrum
+        distance on ``benchmarks/real_textures.py`` and the held-out crop: docs/real_textures.md.
+        153 floats per image (612 B). ``"gains"`` (and one plane or a diagonal support whatever
+        the form): per colour component (the KL basis of the periodic planes,
+        ``params.radial_basis``; the planes themselves for one plane or a diagonal support) a
+        radial power gain at the 17 frequencies (:func:`fit_radial_gain`) alternated with the
+        variance calibration of ``σ`` ``BAND_ROUNDS`` times on a grid of at most ``BAND_GRID``²;
+        17 floats per plane plus the basis.
+    band_smooth_share : float, optional
+        Share of the crop's smooth-part variance (Moisan: what its periodic component lacks) that
+        the band fit puts into the lowest ring; the calibration spreads the rest over every ring.
+        Default ``BAND_SMOOTH_SHARE`` (0.5).
     tol : float
         Validity tolerance on ``min_t |det Λ_t|``.
     max_iter : int
@@ -1603,7 +1662,8 @@ class SAREstimator(nn.Module):
                  stabilize: bool = False, tol: float = DEFAULT_TOL, max_iter: int = 100,
                  correlation: str = "auto", max_variance_ratio: float = math.inf,
                  periodize: bool = True, calibrate: bool = True, noise_floor: float = 0.0,
-                 support_bytes: int | None = DEFAULT_SUPPORT_BYTES, band_limit: bool = True):
+                 support_bytes: int | None = DEFAULT_SUPPORT_BYTES, band_limit: bool = True,
+                 band_form: str = "matrix", band_smooth_share: float | None = None):
         super().__init__()
         if method not in ("ls", "ml"):
             raise ValueError(f"method must be 'ls' or 'ml', got {method!r}")
@@ -1622,6 +1682,12 @@ class SAREstimator(nn.Module):
         self.noise_floor = float(noise_floor)
         self.support_bytes = support_bytes
         self.band_limit = bool(band_limit)
+        if band_form not in BAND_FORMS:
+            raise ValueError(f"band_form must be one of {BAND_FORMS}, got {band_form!r}")
+        self.band_form = band_form
+        if band_smooth_share is not None and not 0 <= float(band_smooth_share) <= 1:
+            raise ValueError(f"band_smooth_share must be in [0, 1], got {band_smooth_share!r}")
+        self.band_smooth_share = BAND_SMOOTH_SHARE if band_smooth_share is None else float(band_smooth_share)
 
     def _support_for(self, C: int, x: torch.Tensor | None = None) -> Support:
         if self.support is None and x is not None and self.support_bytes:
@@ -1716,7 +1782,9 @@ class SAREstimator(nn.Module):
         radial = rbasis = power = None
         band = self.band_limit and min(z.shape[-2:]) >= 16
         B, C = z.shape[:2]
-        if band and C > 1 and not _is_diagonal(support):
+        # Colour planes coupled by the filter: a C × C matrix per ring (the planes' coherence too).
+        colour = band and C > 1 and not _is_diagonal(support) and self.band_form == "matrix"
+        if band and C > 1 and not _is_diagonal(support) and not colour:
             rbasis = kl_basis(z)[1]  # colour components (luminance, chroma): their own band limits
 
         def comps(v):
@@ -1730,7 +1798,8 @@ class SAREstimator(nn.Module):
             if not ring_target:
                 cz, cr = comps(z), comps(z_raw)
                 extra = cr.pow(2).mean((-2, -1)) - cz.pow(2).mean((-2, -1))  # the crop's smooth part
-                ring_target.append(_ring_target(cz.reshape(B * C, 1, *z.shape[-2:]), BAND_SMOOTH_SHARE * extra.reshape(-1)))
+                ring_target.append(_ring_target(cz.reshape(B * C, 1, *z.shape[-2:]),
+                                                self.band_smooth_share * extra.reshape(-1)))
             tg = ring_target[0]
             # Uᵀ Λ^{-1} (the components' filters) and its |.|² on the coarse grid: the same in every round.
             if _is_diagonal(support):
@@ -1759,9 +1828,42 @@ class SAREstimator(nn.Module):
             return g, _inverse_power(coef, support, grid, radial=g, radial_basis=rbasis,
                                      rotated=rot if grid == bgrid else None)
 
-        if band:
+        def fit_colour(coef, sigma2, share, i=slice(None)):
+            # Ring cross-spectra of M Λ^{-1} Σ^{1/2} matched to the periodic planes' (spectral.fit_colour_band).
+            inv = _rotated_inverse(coef[i], support, bgrid)[0]
+            R = fit_colour_band(z_raw[i], (inv * sigma2[i].to(torch.float64).sqrt()[:, None, :, None, None]
+                                           ).permute(0, 3, 4, 1, 2), periodic=z[i], smooth_share=share[i])
+            return R, _inverse_power(coef[i], support, grid, radial=R, rotated=inv if grid == bgrid else None)
+
+        if colour:
+            share = torch.full((B,), self.band_smooth_share, dtype=torch.float64, device=coef.device)
+            radial, power = fit_colour(coef, sigma2, share)
+            # The smooth part in the lowest ring concentrates the variance in a few frequencies (each
+            # draw's std then scatters by ~1 / (2 sqrt(n))): a smaller share where n < BAND_MIN_SPREAD.
+            area = z.shape[-2] * z.shape[-1] / (grid[0] * grid[1])  # (the spread at the image's size)
+            for s in BAND_SHARE_FALLBACK:
+                low = (area * _spread(power, sigma2, grid) < BAND_MIN_SPREAD).any(1) & (share > s)
+                if not bool(low.any()):
+                    break
+                idx = low.nonzero().flatten()
+                share[idx] = s
+                radial[idx], power[idx] = fit_colour(coef, sigma2, share, idx)
+            info["band_smooth_share"] = share.tolist()
+        elif band:
             radial, power = fit_band(coef, sigma2)
-        if self.calibrate:
+        if self.calibrate and colour:
+            # One amplitude per plane folded into the factor's rows (D M): exact, always feasible, and
+            # it keeps the fitted coherence (a σ per plane would move it through the colour coupling).
+            K = _implied_gain(coef, support, grid, radial=radial, power=power)
+            v = torch.einsum("bij,bj->bi", K, sigma2.to(torch.float64))
+            d = torch.where(target > 0, (target / v.clamp_min(1e-300)).sqrt(), torch.ones_like(v))
+            radial = radial * d[:, None, :, None]
+            power = power * (d * d)[:, :, None, None, None]
+            K = _implied_gain(coef, support, grid, radial=radial, power=power)
+            err = torch.einsum("bij,bj->bi", K, sigma2.to(torch.float64)) / target.clamp_min(1e-300) - 1
+            info["calibration_error"] = [float(e) for e in err.abs().amax(1)]
+            ratio = 1 + err
+        elif self.calibrate:
             # (no positive-σ fallback iterations where a shrink follows anyway)
             sigma2, err = calibrate_variance(coef, sigma2, support, grid, target, iters=0 if self.stabilize else 200,
                                              radial=radial, power=power, radial_basis=rbasis)
@@ -1822,6 +1924,17 @@ class SAREstimator(nn.Module):
 
     def extra_repr(self) -> str:
         return f"method={self.method!r}, spectral={self.spectral!r}, support={self.support!r}"
+
+
+def _spread(power: torch.Tensor, sigma2: torch.Tensor, size) -> torch.Tensor:
+    """Effective number of half-plane frequencies ``(Σ P)² / Σ P²`` of each plane's density ``(B, C)``.
+
+    ``P_i = Σ_j power_ij σ_j`` (DC excluded, conjugate twins counted once with their weight);
+    ``power``: :func:`_inverse_power` on the rfft half grid of ``size``.
+    """
+    P = torch.einsum("bijhw,bj->bihw", power, sigma2.to(torch.float64)) * _half_weights(size[1], power.device)
+    P[..., 0, 0] = 0
+    return P.sum((-2, -1)) ** 2 / (P * P).sum((-2, -1)).clamp_min(1e-300)
 
 
 def _shrink_each(measure, n: int, tol: float, steps: int, device=None) -> torch.Tensor:
@@ -1886,9 +1999,17 @@ def _inverse_power(coef: torch.Tensor, support: Support, size, poly: bool = True
 
     ``M``: the radial factor of ``radial``/``radial_basis`` (:class:`SARParams`); identity if None.
     ``rotated``: ``Uᵀ Λ^{-1}`` of :func:`_rotated_inverse` on this grid, already computed (a
-    non-diagonal support with ``radial``).
+    non-diagonal support with ``radial``; ``Λ^{-1}`` for matrices ``radial``).
     """
     H, W = size
+    if radial is not None and radial.dim() == 4:  # the colour matrix form: |(M Λ^{-1})_ij|², blocks of rows
+
+        def finish_matrix(inv, det=None, rows=slice(None)):
+            return _abs2(_apply_radial(inv, _colour_matrix(radial, _radial_freq((H, W), coef.device, rows))))
+
+        if rotated is not None:
+            return finish_matrix(rotated)
+        return _rotated_inverse(coef, support, (H, W), reduce=finish_matrix)
     if radial is not None:
         if _is_diagonal(support):
             lam = sar_transfer(coef, support, (H, W))

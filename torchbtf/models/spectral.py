@@ -1,7 +1,10 @@
-"""Karhunen–Loève (PCA) decorrelation of spectral planes, for the 2D model variants.
+"""Spectral helpers shared by the factor models.
 
-MODEL.md "2D variants": decorrelate the d planes with the eigenvectors of the image's colour
-covariance, fit d independent 2D models, synthesize, transform back.
+Karhunen–Loève (PCA) decorrelation of spectral planes, for the 2D model variants (MODEL.md "2D
+variants": decorrelate the d planes with the eigenvectors of the image's colour covariance, fit d
+independent 2D models, synthesize, transform back); Moisan's periodic component; the colour
+band-limit factor (a real ``C × C`` matrix per ring, :func:`fit_colour_band`) of the SAR, CAR
+and GMRF.
 """
 from __future__ import annotations
 
@@ -9,7 +12,15 @@ import math
 
 import torch
 
-__all__ = ["half_weights", "kl_basis", "kl_forward", "kl_inverse", "periodic_component", "periodic_spectrum"]
+__all__ = [
+    "fit_colour_band",
+    "half_weights",
+    "kl_basis",
+    "kl_forward",
+    "kl_inverse",
+    "periodic_component",
+    "periodic_spectrum",
+]
 
 
 def kl_basis(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -105,3 +116,115 @@ def half_weights(W: int, device) -> torch.Tensor:
     if W % 2 == 0:
         w[-1] = 1.0
     return w
+
+
+# ---------------------------------------------------------------------------- colour band-limit factor
+def _radial_filter(radial: torch.Tensor | None, size, half: bool = False) -> torch.Tensor | None:
+    """The colour band-limit factor ``M(|f|)`` on the grid of ``size``: real ``(B, H, W, C, C)``
+    (``W // 2 + 1`` columns with ``half``), or None.
+
+    ``radial (B, K, C, C)`` holds ``M`` at :data:`torchbtf.models.sar.RADIAL_NODES`; in between it
+    is interpolated linearly in ``|f|`` (a convex combination: ``M S Mᵀ`` stays a density) and held
+    constant outside, as :func:`torchbtf.models.sar.radial_gain` does for the SAR's gains.
+    """
+    if radial is None:
+        return None
+    from .sar import RADIAL_RINGS
+
+    H, W = size
+    dev = radial.device
+    K = radial.shape[1]
+    f1 = torch.fft.fftfreq(H, dtype=torch.float64, device=dev)
+    f2 = (torch.fft.rfftfreq if half else torch.fft.fftfreq)(W, dtype=torch.float64, device=dev)
+    f = torch.sqrt(f1[:, None] ** 2 + f2[None, :] ** 2)
+    pos = (f * (2 * RADIAL_RINGS) - 0.5).clamp(0, K - 1)
+    lo = pos.floor().long().clamp(max=K - 1)
+    hi = (lo + 1).clamp(max=K - 1)
+    t = (pos - lo)[None, :, :, None, None]
+    R = radial.to(torch.float64)
+    return R[:, lo] * (1 - t) + R[:, hi] * t
+
+
+def _sym_sqrt(A: torch.Tensor, inverse: bool = False, both: bool = False):
+    """``A^{±1/2}`` of symmetric PSD ``(..., C, C)`` (eigenvalues floored at 1e-12 of the largest).
+
+    Normalised by the trace first (eigh of a badly scaled matrix may not converge). ``both``:
+    the pair ``(A^{1/2}, A^{-1/2})`` from one eigendecomposition."""
+    tr = torch.diagonal(A, dim1=-2, dim2=-1).sum(-1).abs().clamp_min(1e-300)[..., None, None]
+    e, V = torch.linalg.eigh(torch.nan_to_num(0.5 * (A + A.transpose(-1, -2)) / tr))
+    e = e.clamp_min(1e-12 * e.amax(-1, keepdim=True).clamp_min(1e-300))
+    Vt = V.transpose(-1, -2)
+    if both:
+        r = e.sqrt()
+        return (V * r[..., None, :]) @ Vt * tr.sqrt(), (V / r[..., None, :]) @ Vt * tr.rsqrt()
+    return (V * (e.rsqrt() if inverse else e.sqrt())[..., None, :]) @ Vt * tr.rsqrt().pow(1 if inverse else -1)
+
+
+def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodic: torch.Tensor | None = None,
+                    smooth_share: float | torch.Tensor | None = None) -> torch.Tensor:
+    """The colour band-limit factor ``radial (B, K, C, C)`` of a model with synthesis filter ``Fm``.
+
+    ``raw (B, C, H, W)``: the zero-mean training planes; ``Fm``: the model's synthesis filter
+    ``F`` (``F Fᴴ`` its density) on the rfft half grid of the band grid
+    ``(min(H, 96), min(W, 96))``, complex ``(B, h, wr, C, C)``.
+
+    Per ring of :func:`torchbtf.models.sar._ring_index` (the metric's 16 rings and the corners) the
+    target ``T_k`` is the ring mean of the real cross-periodogram ``Re(Ẑ_i Ẑ_j*) / N`` of the
+    planes' periodic components plus, in the lowest ring, the share
+    ``smooth_share`` (a float or one per image ``(B,)``; default
+    :data:`torchbtf.models.sar.BAND_SMOOTH_SHARE`) of the crop's smooth-part covariance (as the
+    SAR's gains). Fixed point on the node matrices: ``M_k ← X_k M_k`` with ``X_k`` the
+    symmetric solution of ``X S_k X = T_k`` (``S_k``: the ring mean of ``M F Fᴴ Mᵀ``,
+    ``X = S^{-1/2}(S^{1/2} T S^{1/2})^{1/2} S^{-1/2}``), exact for a density constant over a ring.
+    The estimators then fold one amplitude per plane into the rows (the exact variance).
+    ``periodic``: the planes' periodic components when already computed (or the planes
+    themselves, for a toroidal sample: no smooth part). Shared by the SAR, CAR and GMRF.
+    """
+    from .sar import (
+        BAND_GRID,
+        BAND_SMOOTH_SHARE,
+        RADIAL_NODES,
+        _radial_fit_setup,
+        _ring_index,
+    )
+
+    B, C, H, W = raw.shape
+    K = len(RADIAL_NODES)
+    raw = raw.to(torch.float64)
+    z = periodic_component(raw) if periodic is None else periodic.to(torch.float64)
+    z = z - z.mean((-2, -1), keepdim=True)
+    # Ring means of the real cross-periodogram, entries (i, j) as rows: one index_add over the grid.
+    Zr = torch.view_as_real(torch.fft.rfft2(z))  # (B, C, H, Wr, 2)
+    P = torch.einsum("bihwr,bjhwr->bijhw", Zr, Zr).reshape(B * C * C, -1) / (H * W)
+    f1 = torch.fft.fftfreq(H, dtype=torch.float64, device=raw.device)
+    f2 = torch.fft.rfftfreq(W, dtype=torch.float64, device=raw.device)
+    idx, wt = _ring_index(torch.sqrt(f1[:, None] ** 2 + f2[None, :] ** 2), W)
+    idx, wt = idx.flatten(), wt.flatten() * (idx.flatten() >= 0)
+    tw = torch.zeros(K, dtype=torch.float64, device=raw.device).index_add_(0, idx.clamp_min(0), wt)
+    T = P.new_zeros(B * C * C, K).index_add_(1, idx.clamp_min(0), P * wt) / tw.clamp_min(1e-300)
+    T = T.reshape(B, C, C, K).permute(0, 3, 1, 2).contiguous()  # (B, K, C, C)
+    smooth = (torch.einsum("bihw,bjhw->bij", raw, raw) - torch.einsum("bihw,bjhw->bij", z, z)) / (H * W)
+    share = torch.as_tensor(BAND_SMOOTH_SHARE if smooth_share is None else smooth_share, dtype=torch.float64,
+                            device=raw.device).expand(B)
+    T[:, 0] += share[:, None, None] * smooth * (H * W) / tw[0].clamp_min(1e-300)
+    bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
+    # M depends on |f| only and is real: Re(M F Fᴴ Mᵀ) = M Re(F Fᴴ) Mᵀ, so the model's density is
+    # summed over each distinct |f| of the band grid once (sar._radial_fit_setup), and every
+    # round works on those few hundred |f| instead of the grid.
+    inv, mw, A, interp, msum = _radial_fit_setup(bgrid, raw.device)
+    Fr = torch.view_as_real(Fm.to(torch.complex128).reshape(B, -1, C, C))  # (B, n, C, C, 2)
+    S0 = torch.einsum("bnikr,bnjkr->bnij", Fr, Fr) * mw[None, :, None, None]
+    S0 = S0.new_zeros(B, A.shape[1], C, C).index_add_(1, inv, S0)  # (B, R, C, C)
+    valid = (tw > 0) & (msum > 0)
+    Rt = T.new_zeros(B, K, C, C) + torch.eye(C, dtype=torch.float64, device=T.device)
+    for _ in range(iters):
+        Mu = (Rt.permute(0, 2, 3, 1).reshape(B * C * C, K) @ interp).reshape(B, C, C, -1).permute(0, 3, 1, 2)
+        S = torch.einsum("kr,brij->bkij", A, Mu @ S0 @ Mu.transpose(-1, -2))
+        Sh, Si = _sym_sqrt(S, both=True)
+        X = Si @ _sym_sqrt(Sh @ T @ Sh) @ Si
+        Rt = torch.where(valid[None, :, None, None], X @ Rt, Rt)
+    if not bool(valid.all()):  # rings with no frequency (small images): the nearest fitted node's
+        k = torch.arange(K, device=Rt.device)
+        vk = k[valid]
+        Rt = Rt[:, vk[(k[:, None] - vk[None, :]).abs().argmin(1)]] if vk.numel() else torch.eye(C).expand_as(Rt)
+    return Rt
