@@ -333,7 +333,8 @@ def _before() -> list[str]:
 
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
-NOTES = (("Second round: CAR, GMRF, ms3, the references", DOCS / "real_textures_round2.md"),
+NOTES = (("Third round: the SAR's colour matrix band factor", DOCS / "real_textures_colour_band.md"),
+         ("Second round: CAR, GMRF, ms3, the references", DOCS / "real_textures_round2.md"),
          ("Band-limit factor (SAR)", DOCS / "real_textures_band_limit.md"))
 
 

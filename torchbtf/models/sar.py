@@ -94,10 +94,10 @@ BAND_SMOOTH_SHARE = 0.5
 BAND_FORMS = ("matrix", "gains")
 # The colour matrix factor matches the lowest ring (with the smooth share) exactly: on crops whose
 # variance then sits in a handful of frequencies (coffee: half of it at |f| = 1/96) a few draws'
-# std scatters. Measured (benchmarks/real_textures.py, coffee blur/JPEG, 4 seeds): share 0.5 /
-# 0.25 / 0 gave spread 9-10 / 11-13 / 13-30 and worst 4-draw std 0.86 / 0.87 / 0.90x (32 draws:
-# 0.97 / 0.97 / 0.98x). The share steps down these values until every plane's spread (effective
-# number of frequencies, :func:`_spread`) is at least BAND_MIN_SPREAD.
+# std scatters. Measured on coffee blur (96², 4 seeds): share 0.5 / 0.25 / 0 gave spread 9-10 /
+# 11-13 / 13-30 and worst 4-draw std 0.86 / 0.87 / 0.90x (32 draws: 0.97 / 0.97 / 0.98x). The
+# share steps down these values until every plane's spread (effective number of frequencies,
+# _spread) is at least BAND_MIN_SPREAD (docs/real_textures.md).
 BAND_MIN_SPREAD = 15.0
 BAND_SHARE_FALLBACK = (0.25, 0.0)
 
@@ -1610,6 +1610,8 @@ class SAREstimator(nn.Module):
         equations (a ridge). Default 0: with the data-driven support, 1e-4 and 1e-3 gave median
         spectrum distances of 3.87 and 5.44 dB on the blurred crops of
         ``benchmarks/real_textures.py`` against 3.65 dB without (2.78 / 2.30 against 1.85 on JPEG).
+        On top of the colour matrix band factor 0.01 and 0.03 helped some sets and hurt others
+        (exemplar and held-out medians, docs/real_textures.md).
     support_bytes : int or None
         Byte budget of the data-driven default support (float32 coefficients plus its JSON);
         ``None``: the fixed default support.
