@@ -56,9 +56,10 @@ MODES = ("coherent", "independent")
 # Candidate crossovers [cycles per pixel of a level's own lattice], chosen per image at fit time
 # (select_crossover); 0 = the finest level alone. benchmarks/multiscale.py measures them.
 CROSSOVERS = (0.0, 1 / 32, 1 / 16, 1 / 8, 1 / 4)
-# Coherent SAR levels fit per-component band gains (SAREstimator band_form="gains", 240 B per
-# colour level), not the single SAR's colour matrices (612 B): matrices on every level gave models
-# up to 5088 B; on the finest level only (its support within 760 B) 4011 B and median spectrum
+# SAR pyramid levels (coherent, or independent with levels > 1) fit per-component band gains
+# (SAREstimator band_form="gains", 240 B per colour level), not the single SAR's colour matrices
+# (612 B). Coherent ms3 on benchmarks/real_textures.py: matrices on every level gave models up to
+# 5088 B; on the finest level only (its support within 760 B) 4011 B and median spectrum
 # distances 1.04 / 1.21 / 1.98 / 0.97 dB against 1.21 / 1.24 / 2.40 / 1.56, but one 4-draw std
 # at 0.898x (coffee JPEG; 32 draws: 1.015x) and octave powers up to 1.09 dB off the crop's
 # (docs/real_textures.md).
@@ -537,8 +538,9 @@ class MultiscaleModel:
         plane that makes each plane's variance at the training size exactly the image's
         (:func:`plane_scale`).
     **options
-        Passed to each level's estimator (support, method, stabilize, ...). Coherent SAR: the
-        levels fit per-component band gains (``band_form="gains"``) unless told otherwise.
+        Passed to each level's estimator (support, method, stabilize, ...). SAR pyramids (coherent,
+        or ``levels > 1``): the levels fit per-component band gains (``band_form="gains"``, as
+        before the colour matrix factor: within 4 kB) unless told otherwise.
 
     Shape:
         ``fit(x (B, C, H, W)) -> MultiscaleParams``; ``sample(params, (H, W)) -> (B, C, H, W)``.
@@ -569,7 +571,7 @@ class MultiscaleModel:
         self.mode = mode
         self.crossover = None if crossover is None else float(crossover)
         self.calibrate = bool(calibrate)
-        if factor == "sar" and mode == "coherent":  # (module constant above: within 4 kB)
+        if factor == "sar" and (mode == "coherent" or levels > 1):  # (4 kB: the comment after CROSSOVERS)
             options = {"band_form": "gains", **options}
         self.models: list[FactorModel] = [factor_model(factor, synthesizer_options, **options) for _ in range(levels)]
         self.cache_size = int((synthesizer_options or {}).get("cache_size", 8))
