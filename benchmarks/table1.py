@@ -7,8 +7,11 @@ training image, synthesis at 512×512×3; times are medians of repeated runs (af
 
 Accuracy columns:
 
-- ``recovery``: the params fitted to the training image are taken as a known model; an
-  800×800 field is synthesized from them, re-fitted, and the relative coefficient error
+- ``recovery``: the params fitted to the training image, without their band-limit factor
+  (``params.radial``: a filter on top of the Markov model; a re-fit of a field drawn with it
+  splits its spectrum between coefficients and factor differently), are taken as a known
+  model; an 800×800 field is synthesized from them, re-fitted with the same estimator, and the
+  relative coefficient error
   ``‖â − a‖ / ‖a‖`` is reported (SAR's LS estimate is biased by design, MODEL.md).
 - texture statistics of a 512×512 synthesis against the training image
   (:func:`torchbtf.metrics.texture_distance`): radially averaged power spectrum distance [dB],
@@ -28,6 +31,7 @@ Run: ``python benchmarks/table1.py [--repeats 7 --threads N --json bench_out/tab
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import os
 import platform
@@ -114,8 +118,10 @@ def measure_row(r: dict, x: torch.Tensor, repeats: int, size_train: int, size_sy
 
     t_an = median_time(lambda: est(x), repeats)
     t_syn = median_time(synth_cold, repeats)
-    # Accuracy: known model = the fitted params; re-fit on a field it generated.
-    field = syn(params, (size_train, size_train), generator=torch.Generator().manual_seed(1))
+    # Accuracy: known model = the fitted params (no band factor); re-fit on a field it generated.
+    known = params if params.radial is None else dataclasses.replace(
+        params, radial=None, **({"radial_basis": None} if hasattr(params, "radial_basis") else {}))
+    field = syn(known, (size_train, size_train), generator=torch.Generator().manual_seed(1))
     refit = est(field)
     stats = texture_stats(syn(params, (size_synth, size_synth), generator=torch.Generator().manual_seed(2)), x)
     pa, ps = PAPER[r["paper"]]
