@@ -57,6 +57,7 @@ from __future__ import annotations
 import dataclasses
 import math
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -278,12 +279,19 @@ def _solve(w: torch.Tensor, intens: torch.Tensor, lights_t: torch.Tensor, outer_
     return g, cond.sqrt()
 
 
+def _mask(op, a, b):
+    """``op(a, b)`` (a comparison) as a 0/1 tensor of ``a``'s shape and dtype: torch writes a
+    float comparison several times faster than a bool one, and multiplies by it faster too."""
+    return op(a, b, out=torch.empty_like(a))
+
+
 def _residuals(intens, g, lights, shadow_level):
-    """Residuals ``I - L g`` ``(L, P)`` and the linear-regime mask (lit by the fit, not black)."""
+    """Residuals ``I - L g`` ``(L, P)`` and the linear-regime mask (lit by the fit, not black),
+    the mask as 0/1 in the dtype of ``intens``."""
     g32 = g.to(intens.dtype)
     pred = lights @ g32
     lvl = _norm3(g32)[None] * shadow_level
-    usable = torch.minimum(pred, intens) > lvl
+    usable = torch.minimum(pred, intens).gt_(lvl)
     resid = torch.sub(intens, pred, out=pred)  # reuse the prediction's memory
     return resid, usable
 
@@ -293,10 +301,15 @@ def _tukey_weights(resid, usable, scale, cuts):
 
     ``u = r / (c_pos s)`` for positive residuals (highlights only add light), ``u = r / (c_neg
     s)`` for negative ones (shadows only remove it); ``w = (1 - u^2)^2`` for ``|u| < 1``, 0 outside
-    and where ``usable`` is False.
+    and where ``usable`` (0/1) is 0.
     """
     c_neg, c_pos = cuts
-    u = resid * torch.where(resid > 0, 1 / (c_pos * scale), 1 / (c_neg * scale))
+    # The one-sided choice without a select: with k_pos >= k_neg (c_pos <= c_neg) the wanted
+    # product r k is the larger of r k_pos, r k_neg for r > 0 and for r < 0 alike (the smaller
+    # one otherwise); the rounding is monotone, so this holds for the float32 products too.
+    u = resid * (1 / (c_pos * scale))
+    other = resid * (1 / (c_neg * scale))
+    u = torch.maximum(u, other, out=u) if c_pos <= c_neg else torch.minimum(u, other, out=u)
     w = torch.rsub(u.square_(), 1).clamp_min_(0).square_()
     return w.mul_(usable)
 
@@ -304,7 +317,7 @@ def _tukey_weights(resid, usable, scale, cuts):
 def _scale(resid, inl, rho, noise_floor, pool_weight):
     """Residual scale ``(1, P)`` per pixel that holds with few samples.
 
-    ``inl (L, P)``: the current inliers (bool). The residual variance over them with its
+    ``inl (L, P)``: the current inliers (0/1 in the dtype of ``resid``). The residual variance over them with its
     degrees of freedom ``nu = n - 3`` is pooled with ``pool_weight`` pseudo-samples of the
     image-wide (chunk-wide) relative variance: the noise level relative to the albedo is shared by
     all pixels, and a handful of samples alone gives a scale that is often far too small. The
@@ -313,7 +326,7 @@ def _scale(resid, inl, rho, noise_floor, pool_weight):
     has. Inliers are counted with unit weights (Tukey weights would shrink the scale round after
     round). Floored at ``noise_floor * rho``.
     """
-    w = inl.to(resid.dtype)
+    w = inl
     dof = w.sum(dim=0) - 3
     var = (w * resid.square()).sum(dim=0) / dof.clamp_min(1)
     ok = (dof >= 1) & (rho > 0)
@@ -338,7 +351,7 @@ def _irls(intens, g, w, bad, lights_t, outer_t, cfg, iterations):
     for it in range(iterations):
         resid, usable = _residuals(intens, g, cfg["lights"], cfg["shadow_level"])
         if it < 2:  # the scale is re-estimated in the first two rounds, then held fixed
-            scale = _scale(resid, (w > 0) & usable, _norm3(g).to(intens.dtype), cfg["noise_floor"],
+            scale = _scale(resid, _mask(torch.gt, w, 0.0).mul_(usable), _norm3(g).to(intens.dtype), cfg["noise_floor"],
                            cfg["pool_weight"])
         w_new = _tukey_weights(resid, usable, scale, cfg["cuts"])
         g_new, cond_new = _solve(w_new, intens, lights_t, outer_t, cfg["max_condition"])
@@ -365,13 +378,13 @@ def _trim_start(intens, srt, lit, lights_t, outer_t, cfg, hi_lists):
     lists share it. Returns one ``(g (3, P), w (L, P), cond (P,))`` per list.
     """
     n_l = intens.shape[0]
-    base = (intens >= srt[cfg["lo"]]) & lit
+    base = _mask(torch.ge, intens, srt[cfg["lo"]]).mul_(lit)
     state = [None] * len(hi_lists)  # per list: g, cond, thr, done
     for hi in sorted({h for hl in hi_lists for h in hl}, reverse=True):
         if all(st is not None and bool(st[3].all()) for st in state):
             break
         t_k = srt[n_l - 1 - hi]
-        wk = (base & (intens <= t_k)).to(intens.dtype)
+        wk = _mask(torch.le, intens, t_k).mul_(base)
         gk, ck = _solve(wk, intens, lights_t, outer_t, cfg["trim_condition"])
         good = (ck <= cfg["trim_condition"]) & (wk.sum(dim=0) >= cfg["min_keep"])
         for j, hl in enumerate(hi_lists):
@@ -384,7 +397,7 @@ def _trim_start(intens, srt, lit, lights_t, outer_t, cfg, hi_lists):
             take = ~done if hi == hl[-1] else ~done & good
             state[j] = (torch.where(take, gk, g), torch.where(take, ck, cond),
                         torch.where(take, t_k, thr), done | take)
-    return [(g, (base & (intens <= thr)).to(intens.dtype), cond) for g, cond, thr, _ in state]
+    return [(g, _mask(torch.le, intens, thr).mul_(base), cond) for g, cond, thr, _ in state]
 
 
 def _fit_chunk(intens, intens64, lights_t, outer_t, pinv, method, cfg):
@@ -398,19 +411,22 @@ def _fit_chunk(intens, intens64, lights_t, outer_t, pinv, method, cfg):
     if method == "lstsq":
         return g_all, None, torch.zeros(n_p, dtype=torch.bool, device=intens.device)
 
-    # Order statistics per pixel: sorting the (P, L) transpose along its contiguous rows is ~3x
-    # faster than sorting (L, P) along dim 0. Rows of `srt` index ranks: srt[k] is (P,).
-    srt = intens.T.contiguous().sort(dim=1).values.T
+    # Order statistics per pixel; rows of `srt` index ranks: srt[k] is (P,). On the CPU NumPy's
+    # (SIMD) sort of the columns is ~10x faster than torch's sort of the (P, L) transpose rows.
+    if intens.device.type == "cpu":
+        srt = torch.from_numpy(np.sort(intens.numpy(), axis=0))
+    else:
+        srt = intens.T.contiguous().sort(dim=1).values.T
     # Relative to the median, not the maximum: one highlight must not make the whole pixel "dark".
     med = srt[n_l // 2]
-    lit = intens > cfg["shadow_level"] * med
+    lit = _mask(torch.gt, intens, cfg["shadow_level"] * med)  # 0/1 (as every weight mask here)
     hi_lists = [cfg["hi_list"]] + ([cfg["hi_shallow"]] if method == "irls" and cfg["hi_shallow"] else [])
     starts = _trim_start(intens, srt, lit, lights_t, outer_t, cfg, hi_lists)
     g, w, cond = starts[0]
     bad = ~(cond <= cfg["max_condition"])
     if bool(bad.any()):
         # Too few trimmed samples left (deep shadows): start those pixels from all lit samples.
-        w_lit = lit.to(intens.dtype)
+        w_lit = lit
         g_lit, cond_lit = _solve(w_lit, intens, lights_t, outer_t, cfg["max_condition"])
         g = torch.where(bad, g_lit, g)
         w = torch.where(bad, w_lit, w)
@@ -429,7 +445,7 @@ def _fit_chunk(intens, intens64, lights_t, outer_t, pinv, method, cfg):
             if kind == "shallow":
                 gb, wb, cb = starts[1]
             else:
-                wb = ((intens >= med) & lit).to(intens.dtype)
+                wb = _mask(torch.ge, intens, med).mul_(lit)
                 gb, cb = _solve(wb, intens, lights_t, outer_t, cfg["max_condition"])
             badb = ~(cb <= cfg["max_condition"])
             gb = torch.where(badb, g, gb)
