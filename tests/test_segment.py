@@ -83,6 +83,23 @@ def test_uniform_fast_path_equals_bucketize() -> None:
     assert (fast - slow).abs().max().item() <= 1.0 / 256 + 1e-7
 
 
+def test_subsampled_uint8_codes_read_as_words_equal_the_byte_gather() -> None:
+    from torchbtf.segment import _linear_planes, _strided_codes
+
+    g = torch.Generator().manual_seed(5)
+    big = torch.randint(0, 256, (5, 3, 64, 96), dtype=torch.uint8, generator=g)
+    fast = [big[:, :, ::4, ::4], big[1:4, :, 2::4, ::8], big[:, :, ::8, ::8], big[:, 1:2, ::4, ::4]]
+    slow = [big[:, :, ::3, ::3], big[:, :, 1::4, 3::4], big, big[:, :, ::4, 93::4]]  # the byte path
+    for v in fast + slow:
+        codes = _strided_codes(v)
+        assert (codes is not None) == any(v is f for f in fast), (v.shape, v.stride(), v.storage_offset())
+        want = v.transpose(0, 1).reshape(v.shape[1], -1).int()
+        if codes is not None:
+            assert torch.equal(codes.view_as(want), want)
+        for linear in (False, True):
+            assert torch.equal(_linear_planes(v, linear), _linear_planes(v.contiguous(), linear))
+
+
 # ----------------------------------------------------------------------------- segmentation
 
 
