@@ -114,7 +114,9 @@ def test_sar_one_plane_valid_iff_nonsingular(coef, h, w, dtype):
     sup = Support({(0, 0): [(0, 1), (1, 0), (1, 1)]}, planes=1)
     p = SARParams(coef=torch.tensor([coef], dtype=dtype), sigma2=torch.ones(1, 1, dtype=dtype),
                   mean=torch.full((1, 1), 0.5, dtype=dtype), support=sup)
-    m = np_sar_min_det(np.array(coef), sup, (h, w))
+    # The reference sees the coefficients as the model holds them (float32 rounding can move a
+    # sum of exactly 1 off the singular point: [1/3] * 3 has det 1 - 3·fl32(1/3) = -3e-8).
+    m = np_sar_min_det(p.coef[0].double().numpy(), sup, (h, w))
     syn = SARSynthesizer()
     try:
         y = syn(p, (h, w), generator=torch.Generator().manual_seed(0))
