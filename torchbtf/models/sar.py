@@ -23,6 +23,7 @@ Estimation:
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import warnings
 import weakref
@@ -312,14 +313,9 @@ def correlations(y: torch.Tensor, support: Support, method: str = "auto") -> tup
     return out, R
 
 
-_INDEX_CACHE: dict = {}
-
-
+@functools.lru_cache(maxsize=64)  # data-driven supports differ per image: bounded
 def _normal_index(support: Support, R: int, device) -> list[tuple[torch.Tensor, torch.Tensor, int]]:
     """Flat indices into the correlation tensor for each plane's ``G_i``, ``h_i`` and ``C_ii(0)``."""
-    key = (support, R, str(device))
-    if key in _INDEX_CACHE:
-        return _INDEX_CACHE[key]
     C = support.planes
     n = 2 * R + 1
 
@@ -333,7 +329,6 @@ def _normal_index(support: Support, R: int, device) -> list[tuple[torch.Tensor, 
         h = [flat(i, ja, sa) for (ja, sa) in reg]
         out.append((torch.tensor(G, dtype=torch.long, device=device).reshape(len(reg), len(reg)),
                     torch.tensor(h, dtype=torch.long, device=device), flat(i, i, (0, 0))))
-    _INDEX_CACHE[key] = out
     return out
 
 
@@ -578,30 +573,23 @@ def _ring_target(z: torch.Tensor, extra: torch.Tensor | None = None) -> tuple[to
     return target, wt
 
 
-_RADIAL_SETUP: dict = {}
-
-
+@functools.lru_cache(maxsize=32)
 def _radial_fit_setup(size: tuple[int, int], device):
     """Per model grid (cached): the index of each half-grid frequency's distinct ``|f|``, the
     column weights, the ring means over the distinct ``|f|`` as a matrix ``(K, R)``, the gain
     interpolation to them ``(K, R)`` and the rings' weights ``(K,)``."""
-    key = (size, str(device))
-    if key not in _RADIAL_SETUP:
-        if len(_RADIAL_SETUP) > 32:
-            _RADIAL_SETUP.clear()
-        f = _radial_freq(size, device)
-        mi, mw = _ring_index(f, size[1])
-        fu, inv = torch.unique(f.flatten(), return_inverse=True)
-        ri = mi.flatten().new_empty(fu.numel()).scatter_(0, inv, mi.flatten())  # (one ring per |f|)
-        K = len(RADIAL_NODES)
-        msum = torch.zeros(K, dtype=torch.float64, device=device).index_add_(0, mi.flatten().clamp_min(0),
-                                                                           mw.flatten() * (mi.flatten() >= 0))
-        A = torch.zeros(K, fu.numel(), dtype=torch.float64, device=device)
-        ok = ri >= 0
-        A[ri[ok], ok.nonzero().flatten()] = 1.0
-        A = A / msum.clamp_min(1e-300)[:, None]
-        _RADIAL_SETUP[key] = (inv, mw.flatten(), A, _radial_interp(fu), msum)
-    return _RADIAL_SETUP[key]
+    f = _radial_freq(size, device)
+    mi, mw = _ring_index(f, size[1])
+    fu, inv = torch.unique(f.flatten(), return_inverse=True)
+    ri = mi.flatten().new_empty(fu.numel()).scatter_(0, inv, mi.flatten())  # (one ring per |f|)
+    K = len(RADIAL_NODES)
+    msum = torch.zeros(K, dtype=torch.float64, device=device).index_add_(0, mi.flatten().clamp_min(0),
+                                                                   mw.flatten() * (mi.flatten() >= 0))
+    A = torch.zeros(K, fu.numel(), dtype=torch.float64, device=device)
+    ok = ri >= 0
+    A[ri[ok], ok.nonzero().flatten()] = 1.0
+    A = A / msum.clamp_min(1e-300)[:, None]
+    return inv, mw.flatten(), A, _radial_interp(fu), msum
 
 
 def fit_radial_gain(model: torch.Tensor, model_size: tuple[int, int], z: torch.Tensor | None = None,
@@ -941,17 +929,10 @@ def _half_spectrum_noise(shape, dtype, device, generator, std: float, explicit: 
     return e
 
 
-_NEG_ROWS: dict = {}
-
-
+@functools.lru_cache(maxsize=64)
 def _neg_rows(H: int, device) -> torch.Tensor:
     """``(-arange(H)) % H`` (the row of each frequency's conjugate), cached per (H, device)."""
-    key = (H, str(device))
-    if key not in _NEG_ROWS:
-        if len(_NEG_ROWS) > 64:
-            _NEG_ROWS.clear()
-        _NEG_ROWS[key] = (-torch.arange(H, device=device)) % H
-    return _NEG_ROWS[key]
+    return (-torch.arange(H, device=device)) % H
 
 
 def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = None,
@@ -1036,18 +1017,10 @@ def _det_window(coef: torch.Tensor, support: Support) -> torch.Tensor | None:
             + _polymul(m[0][2], cof((1, 0), (2, 1), (1, 1), (2, 0))))
 
 
-_DET_PHASES: dict = {}
-
-
+@functools.lru_cache(maxsize=32)
 def _det_phases(H: int, W: int, R: int, device) -> tuple[torch.Tensor, torch.Tensor]:
     """The phases :func:`sar_det` evaluates a determinant window with, cached per size."""
-    key = (H, W, R, str(device))
-    if key not in _DET_PHASES:
-        if len(_DET_PHASES) > 32:
-            _DET_PHASES.clear()
-        _DET_PHASES[key] = (_phases(H, R, torch.complex128, device),
-                            _phases(W, R, torch.complex128, device, real_half=True))
-    return _DET_PHASES[key]
+    return _phases(H, R, torch.complex128, device), _phases(W, R, torch.complex128, device, real_half=True)
 
 
 def sar_det(coef: torch.Tensor, support: Support, size) -> torch.Tensor:
@@ -1106,9 +1079,7 @@ def _loglik_terms(coef: torch.Tensor, support: Support, size: tuple[int, int], e
     return sum_logdet / N - 0.5 * s2.clamp_min(1e-300).log().sum(-1) - 0.5 * d * (1 + math.log(2 * math.pi)), s2
 
 
-_DERIV_CACHE: dict = {}
-
-
+@functools.lru_cache(maxsize=64)  # data-driven supports differ per image: bounded
 def _derivative_index(support: Support, device):
     """Gather indices of the analytic gradient and Hessian of ``Σ_t log|det Λ_t|``.
 
@@ -1118,9 +1089,6 @@ def _derivative_index(support: Support, device):
     the entries of M and of products of two entries, at lags within ``2R``. Returns the entry
     pairs to multiply, the lag window radius and the index tensors.
     """
-    key = (support, str(device))
-    if key in _DERIV_CACHE:
-        return _DERIV_CACHE[key]
     C, R2 = support.planes, 2 * max(support.radius, 0)
     terms = support.terms
     diag = _is_diagonal(support)
@@ -1162,7 +1130,6 @@ def _derivative_index(support: Support, device):
         "gent": torch.tensor([j * C + i for i, j, _ in terms], dtype=torch.long, device=device),
         "g1": (lag[:, 0] + R2).to(device), "g2": (lag[:, 1] + R2).to(device),
     }
-    _DERIV_CACHE[key] = out
     return out
 
 
@@ -1207,19 +1174,12 @@ def _inverse3(lam: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return out, det
 
 
-_ML_PHASES: dict = {}
-
-
+@functools.lru_cache(maxsize=32)
 def _ml_phases(H: int, W: int, R: int, device) -> tuple[torch.Tensor, torch.Tensor]:
     """``e1 (n, H)`` and the weighted ``e2 (Wr, n)`` (half-grid column weights, ``/ N``) of the lag sums, cached."""
-    key = (H, W, R, str(device))
-    if key not in _ML_PHASES:
-        if len(_ML_PHASES) > 32:
-            _ML_PHASES.clear()
-        e1 = _phases(H, R, torch.complex128, device)
-        e2 = (_phases(W, R, torch.complex128, device, real_half=True) * _half_weights(W, device)).transpose(0, 1)
-        _ML_PHASES[key] = (e1, e2.contiguous() / (H * W))
-    return _ML_PHASES[key]
+    e1 = _phases(H, R, torch.complex128, device)
+    e2 = (_phases(W, R, torch.complex128, device, real_half=True) * _half_weights(W, device)).transpose(0, 1)
+    return e1, e2.contiguous() / (H * W)
 
 
 def _logdet_hessian(E: torch.Tensor, ix: dict, size: tuple[int, int], f: int = 1) -> torch.Tensor:
