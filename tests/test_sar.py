@@ -268,6 +268,72 @@ def test_synthesis_is_reproducible_and_matches_the_explicit_noise_path():
     torch.testing.assert_close(y.double(), ref, atol=1e-4, rtol=0)
 
 
+def _factor_matrix(fac, C):
+    """``L = U D`` of a :class:`DrawFactor` as ``(B, C, C, H, Wr)``, the folded sqrt 2 kept."""
+    D = torch.view_as_complex(fac.scale.contiguous()).real.to(torch.complex128)
+    B, _, H, Wr = D.shape
+    U = torch.zeros(B, C, C, H, Wr, dtype=torch.complex128)
+    U[:, range(C), range(C)] = 1
+    for j, u in zip(range(C - 2, -1, -1), fac.lower):
+        U[:, j + 1:, j] = u.to(torch.complex128)
+    return U * D[:, None]
+
+
+@pytest.mark.parametrize("W", [24, 23])
+def test_draw_factor_has_the_filters_density_and_the_draw_is_that_factor(W):
+    from torchbtf.models.sar import _half_spectrum_noise, draw_factor
+
+    H = 32
+    p = true_params(noncausal_support())
+    syn = SARSynthesizer(draw="cholesky")
+    F = syn.filter(p, (H, W))
+    fac = draw_factor(F, W)
+    fused = syn._entry(p, (H, W))[1]  # built inside the filter's block loop: the same factor
+    torch.testing.assert_close(fused.scale, fac.scale, atol=1e-12, rtol=1e-12)
+    for a, b in zip(fused.lower, fac.lower):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
+    assert fac is not None and fac.folded and fac.dc
+    L = _factor_matrix(fac, 3)
+    L[..., :: (W // 2 if W % 2 == 0 else W)] /= math.sqrt(2)  # the CPU draw's folded sqrt 2
+    S = torch.einsum("bikhw,bjkhw->bijhw", F, F.conj())
+    torch.testing.assert_close(torch.einsum("bikhw,bjkhw->bijhw", L, L.conj()), S, atol=1e-12 * float(S.abs().max()),
+                               rtol=0)
+    # The synthesizer's draw is irfft2(L · noise): the same half-spectrum noise as the filter path.
+    y = syn(p, (H, W), generator=torch.Generator().manual_seed(3))
+    e = _half_spectrum_noise((1, 3, H, W), torch.float64, "cpu", torch.Generator().manual_seed(3),
+                             1 / math.sqrt(2 * H * W), explicit=False)
+    z = torch.einsum("bijhw,bjhw->bihw", L, e)
+    z[..., 0, 0] = p.mean
+    torch.testing.assert_close(y, torch.fft.irfft2(z, s=(H, W), norm="forward"), atol=1e-12, rtol=0)
+    # float32 params: float32 noise, the same factor to float32 rounding.
+    y32 = SARSynthesizer(draw="cholesky")(p.to(torch.float32), (H, W), generator=torch.Generator().manual_seed(3))
+    e = _half_spectrum_noise((1, 3, H, W), torch.float32, "cpu", torch.Generator().manual_seed(3),
+                             1 / math.sqrt(2 * H * W), explicit=False)
+    z = torch.einsum("bijhw,bjhw->bihw", L, e.to(torch.complex128))
+    z[..., 0, 0] = p.mean
+    ref = torch.fft.irfft2(z, s=(H, W), norm="forward")
+    torch.testing.assert_close(y32.double(), ref, atol=1e-5 * float(ref.std()), rtol=0)
+
+
+def test_draw_factor_falls_back_to_the_filter_where_the_density_is_singular():
+    from torchbtf.models.sar import draw_factor
+
+    F = torch.randn(2, 3, 3, 8, 5, dtype=torch.complex128, generator=torch.Generator().manual_seed(0))
+    assert draw_factor(F, 8) is not None and draw_factor(F, 9) is not None
+    G = F.clone()
+    G[:, 2] = G[:, 1]  # two planes the same field: F F^H singular everywhere
+    assert draw_factor(G, 8) is None
+    G = F.clone()
+    G[..., 0, 0] = 0  # singular at DC only: usable for zero-mean draws
+    fac = draw_factor(G, 8)
+    assert fac is not None and not fac.dc
+    assert draw_factor(F[:, :1, :1], 8) is None  # one plane: the filter is already a scale
+    with pytest.raises(ValueError, match="columns"):
+        draw_factor(F, 12)
+    with pytest.raises(ValueError, match="draw must be"):
+        SARSynthesizer(draw="lu")
+
+
 def test_params_protocol():
     p = SAREstimator(Support.nearest(3, planes=3))(torch.rand(2, 3, 32, 32, dtype=torch.float64))
     d = p.to_dict(1)

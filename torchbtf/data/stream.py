@@ -15,9 +15,11 @@ workers is exactly the sequence, each index once.
 
 Synthesis reuses one synthesizer per model, whose filter cache holds every params entry (for
 SAR: after the first sample of an entry a draw is the noise, drawn directly in the DFT
-domain, one complex multiply per filter entry and one inverse FFT). Samples are drawn one at a time: at 256² a batched FFT of several samples was
-measured slower per sample than single ones on the development CPU (the batch no longer fits
-the cache), and per-sample generators keep the content independent of batching.
+domain, the triangular Cholesky factor of the entry's cross-spectral density applied in place,
+``SARSynthesizer(draw="cholesky")``, and one inverse FFT). Samples are drawn one at a time: at
+256² a batched FFT of several samples was measured slower per sample than single ones on the
+development CPU (the batch no longer fits the cache), and per-sample generators keep the
+content independent of batching.
 """
 from __future__ import annotations
 
@@ -93,7 +95,10 @@ class _ParamsSource:
             cls = _REGISTRY[params.model][1]
             # The SAR filter cache is an LRU: it must hold every entry, or a stream that cycles
             # through more entries than the cache rebuilds a filter on nearly every sample.
-            kw = {"cache_size": max(8, B)} if "cache_size" in inspect.signature(cls).parameters else {}
+            sig = inspect.signature(cls).parameters
+            kw = {"cache_size": max(8, B)} if "cache_size" in sig else {}
+            if "draw" in sig:  # the SAR's Cholesky draw: a one-time factorisation, cheaper samples
+                kw["draw"] = "cholesky"
             synthesizer = cls(**kw)
         elif not callable(synthesizer):
             raise TypeError(f"synthesizer must be callable (an nn.Module), got {type(synthesizer).__name__}")

@@ -28,7 +28,7 @@ import math
 import warnings
 import weakref
 from collections import OrderedDict
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import torch
 from torch import nn
@@ -54,11 +54,13 @@ from .spectral import half_weights as _half_weights
 
 __all__ = [
     "RADIAL_NODES",
+    "DrawFactor",
     "SAREstimator",
     "SARParams",
     "SARSynthesizer",
     "calibrate_variance",
     "correlations",
+    "draw_factor",
     "fit_radial_gain",
     "radial_gain",
     "sar_det",
@@ -808,7 +810,8 @@ def _evaluate(polys: torch.Tensor, e1: torch.Tensor, e2: torch.Tensor) -> torch.
 
 def _filter_block_poly(stacked: torch.Tensor, det_poly: torch.Tensor, e1, e2, out: torch.Tensor,
                        amp: torch.Tensor | None = None) -> torch.Tensor:
-    """Write ``M(ω) · adj(ω) · diag(sq) / det(ω)`` into ``out (B, C, C, h, w)``; returns ``det (B, h, w)``.
+    """Write ``M(ω) · adj(ω) · diag(sq) / det(ω)`` into ``out (B, C, C, h, w)``; returns ``det (B, h, w)``
+    and the float64 values.
 
     ``stacked (B·C·C, n, n)``: the adjugate windows with ``Σ^{1/2}`` folded into column j;
     ``amp``: the radial factor :func:`_radial_matrix` (``M``; None: identity), applied in
@@ -820,11 +823,11 @@ def _filter_block_poly(stacked: torch.Tensor, det_poly: torch.Tensor, e1, e2, ou
     if amp is not None:
         vals = _apply_radial(vals, amp)
     out.copy_(vals)  # (a multiply with a lower-precision out= is several times slower than this)
-    return det
+    return det, vals
 
 
 def sar_filter(params: SARParams, size: tuple[int, int], dtype: torch.dtype = torch.complex128,
-               tol: float = 0.0, row_block: int | None = None) -> torch.Tensor:
+               tol: float = 0.0, row_block: int | None = None, factor: bool = False):
     """The synthesis filter ``F_t = Λ_t^{-1} Σ^{1/2}`` (times ``sqrt(g(|f|))``) on the rfft half grid.
 
     ``g``: the params' radial band-limit gain (:func:`radial_gain`), when they have one.
@@ -832,6 +835,9 @@ def sar_filter(params: SARParams, size: tuple[int, int], dtype: torch.dtype = to
     Built in float64 in blocks of rows (bounded memory at 4096² and beyond) and stored as
     ``dtype``. For a diagonal support (``pca2d``) only the diagonal is kept:
     ``(B, C, H, W//2+1)``; otherwise ``(B, C, C, H, W//2+1)``.
+
+    ``factor=True`` returns ``(F, draw factor)`` (:func:`draw_factor`, built from each block's
+    float64 values before the cast; None for a diagonal or one-plane filter).
 
     Raises
     ------
@@ -860,13 +866,16 @@ def sar_filter(params: SARParams, size: tuple[int, int], dtype: torch.dtype = to
         e2 = _phases(W, Rd, torch.complex128, params.coef.device, real_half=True)
         e1_all = _phases(H, Rd, torch.complex128, params.coef.device)
     radial = params.radial
+    fb = _FactorBuilder(B, C, H, W, dtype, params.coef.device) if factor and not diag and C > 1 else None
     for r0 in range(0, H, row_block):
         rows = slice(r0, min(H, r0 + row_block))
         amp = None if radial is None else _radial_matrix(radial, params.radial_basis,
                                                          _radial_freq((H, W), params.coef.device, rows))
         if poly:
-            det_abs = _filter_block_poly(stacked, det_poly, e1_all[:, rows], e2, F[:, :, :, rows], amp).abs()
-            min_det = torch.minimum(min_det, det_abs.flatten(1).amin(1))
+            det, vals = _filter_block_poly(stacked, det_poly, e1_all[:, rows], e2, F[:, :, :, rows], amp)
+            if fb is not None:
+                fb.add(vals, rows)
+            min_det = torch.minimum(min_det, det.abs().flatten(1).amin(1))
             continue
         lam = sar_transfer(params.coef, params.support, (H, W), rows)
         if diag:
@@ -878,6 +887,8 @@ def sar_filter(params: SARParams, size: tuple[int, int], dtype: torch.dtype = to
             _, det = _inverse(lam, sq, F[:, :, :, rows])
             if amp is not None:
                 F[:, :, :, rows] = _apply_radial(F[:, :, :, rows], amp)
+            if fb is not None:
+                fb.add(F[:, :, :, rows], rows)
             det_abs = det.abs()
         min_det = torch.minimum(min_det, det_abs.flatten(1).amin(1))
     bad = min_det < tol
@@ -886,6 +897,8 @@ def sar_filter(params: SARParams, size: tuple[int, int], dtype: torch.dtype = to
             f"SAR model is unstable at size {H}x{W}: min_t |det Λ_t| = {float(min_det.min()):.3g} "
             f"< tolerance {tol:g} (batch entries {bad.nonzero().flatten().tolist()}); "
             "refit with stabilize=True or a smaller support")
+    if factor:
+        return F, None if fb is None else fb.result()
     return F
 
 
@@ -913,13 +926,16 @@ def white_spectrum(shape, dtype: torch.dtype, device=None, generator: torch.Gene
     return _half_spectrum_noise(shape, dtype, device, generator, std, explicit=True)
 
 
-def _half_spectrum_noise(shape, dtype, device, generator, std: float, explicit: bool) -> torch.Tensor:
+def _half_spectrum_noise(shape, dtype, device, generator, std: float, explicit: bool | None) -> torch.Tensor:
     """Worker of :func:`white_spectrum`. ``explicit=False`` leaves columns 0 and W/2 as drawn
-    (scaled by sqrt 2) for an inverse real FFT that takes their Hermitian part itself."""
+    (scaled by sqrt 2) for an inverse real FFT that takes their Hermitian part itself;
+    ``None`` leaves them as drawn, unscaled (a :class:`DrawFactor` has the sqrt 2 folded in)."""
     B, C, H, W = shape
     Wr = W // 2 + 1
     z = torch.empty(B, C, H, Wr, 2, dtype=dtype, device=device).normal_(0.0, std, generator=generator)
     e = torch.view_as_complex(z)
+    if explicit is None:
+        return e
     # Columns 0 and W/2 (even W) in one strided view; each made Hermitian along rows.
     cols = e[..., :: Wr - 1] if W % 2 == 0 and Wr > 1 else e[..., :1]
     if explicit:
@@ -927,6 +943,155 @@ def _half_spectrum_noise(shape, dtype, device, generator, std: float, explicit: 
     else:
         cols.mul_(math.sqrt(2))
     return e
+
+
+class DrawFactor(NamedTuple):
+    """A cheaper filter for *drawing* a colour-coupled field: ``U · (D ⊙ ε̂)`` per frequency.
+
+    ``L = U D`` (``U`` unit lower triangular, ``D`` real positive diagonal) is the Cholesky
+    factor of the field's cross-spectral density ``F F^H``. White complex Gaussian noise is
+    invariant under a unitary map, so ``L ε̂`` and ``F ε̂`` are the same random field: the
+    draw costs one real scale and ``C (C - 1) / 2`` complex multiply-adds per frequency
+    instead of ``C²`` complex multiply-adds (measured 0.19 → 0.11 ms at 256²×3, 1 thread). A given noise
+    is *not* mapped to the same field as by ``F`` (which is the SAR recursion's response):
+    explicit noise always goes through ``F``.
+
+    Attributes
+    ----------
+    scale : torch.Tensor
+        ``(B, C, H, W // 2 + 1, 2)`` real: ``D`` on the real and imaginary parts; on the CPU
+        the sqrt 2 of the half spectrum's columns 0 and W/2 is folded in (``folded``).
+    lower : tuple of torch.Tensor
+        For ``j = C - 2 .. 0``: ``U[:, j+1:, j]``, complex ``(B, C - 1 - j, H, W // 2 + 1)``.
+    folded : bool
+        Whether ``scale`` holds the CPU half spectrum's sqrt 2 (see :func:`sar_synthesize`).
+    dc : bool
+        Whether the DC term is exact (False where ``F F^H`` is singular there only: then only a
+        zero-mean draw, which replaces the DC term by the mean, may use the factor).
+    """
+
+    scale: torch.Tensor
+    lower: tuple
+    folded: bool
+    dc: bool
+
+
+def _cholesky_planes(vals: torch.Tensor):
+    """Per-frequency Cholesky factor of ``S = F F^H`` for a block ``F (B, C, C, h, w)``.
+
+    Written out per entry on float64 ``(B, h, w)`` planes (real arithmetic, vectorised over the
+    frequencies; no batched tiny LAPACK calls). Returns the diagonal ``[L_jj]``, the entries
+    ``{(i, j): (re, im)}`` of ``L`` below it, and a mask of singular pivots (set to 1 there,
+    with the column below zeroed).
+    """
+    C = vals.shape[1]
+    re, im = vals.real.to(torch.float64), vals.imag.to(torch.float64)  # contiguous copies
+
+    def s_entry(i: int, j: int):
+        a_re = torch.zeros_like(re[:, 0, 0])
+        if i == j:
+            for k in range(C):
+                a_re.addcmul_(re[:, i, k], re[:, i, k]).addcmul_(im[:, i, k], im[:, i, k])
+            return a_re, None
+        a_im = torch.zeros_like(a_re)
+        for k in range(C):
+            a_re.addcmul_(re[:, i, k], re[:, j, k]).addcmul_(im[:, i, k], im[:, j, k])
+            a_im.addcmul_(im[:, i, k], re[:, j, k]).addcmul_(re[:, i, k], im[:, j, k], value=-1)
+        return a_re, a_im
+
+    L: dict = {}
+    D = []
+    bad_any = torch.zeros_like(re[:, 0, 0], dtype=torch.bool)
+    for j in range(C):
+        sjj = s_entry(j, j)[0]
+        d = sjj.clone()
+        for k in range(j):
+            d.sub_(L[j, k][0].square()).sub_(L[j, k][1].square())
+        # A pivot at rounding level of the plane's power: singular there.
+        bad = d <= 1e-12 * sjj.clamp_min(1e-300)
+        if bool(bad.any()):
+            bad_any |= bad
+            d.masked_fill_(bad, 1.0)
+        d = d.sqrt_()
+        D.append(d)
+        for i in range(j + 1, C):
+            v_re, v_im = s_entry(i, j)
+            for k in range(j):  # v -= L_ik conj(L_jk)
+                (a, b), (c, e) = L[i, k], L[j, k]
+                v_re.sub_(a * c).sub_(b * e)
+                v_im.sub_(b * c).add_(a * e)
+            v_re.div_(d).masked_fill_(bad, 0.0)
+            v_im.div_(d).masked_fill_(bad, 0.0)
+            L[i, j] = (v_re, v_im)
+    return D, L, bad_any
+
+
+class _FactorBuilder:
+    """Assembles a :class:`DrawFactor` from blocks of rows (inside a filter's float64 block loop)."""
+
+    def __init__(self, B: int, C: int, H: int, W: int, dtype: torch.dtype, device):
+        Wr = W // 2 + 1
+        self.W, self.C = W, C
+        rdt = torch.empty((), dtype=dtype).real.dtype
+        self.scale = torch.empty(B, C, H, Wr, 2, dtype=rdt, device=device)
+        self.lower = tuple(torch.empty(B, C - 1 - j, H, Wr, dtype=dtype, device=device) for j in range(C - 2, -1, -1))
+        self.ok, self.dc = True, True
+
+    def add(self, vals: torch.Tensor, rows: slice, sub: int = 64) -> None:
+        # Sub-blocks of ``sub`` rows: the ~20 float64 planes of the algebra stay in L2.
+        for r in range(0, vals.shape[-2], sub):
+            self._add(vals[..., r:r + sub, :], slice(rows.start + r, rows.start + min(r + sub, vals.shape[-2])))
+
+    def _add(self, vals: torch.Tensor, rows: slice) -> None:
+        if not self.ok:
+            return
+        D, L, bad = _cholesky_planes(vals)
+        if bool(bad.any()):
+            at_dc = torch.zeros_like(bad)
+            if rows.start == 0:
+                at_dc[:, 0, 0] = True
+            if bool((bad & ~at_dc).any()):  # singular away from DC: the filter draws instead
+                self.ok = False
+                return
+            self.dc = False
+        C = self.C
+        for j in range(C):
+            self.scale[:, j, rows] = D[j][..., None]
+        for n, j in enumerate(range(C - 2, -1, -1)):
+            for m, i in enumerate(range(j + 1, C)):
+                self.lower[n][:, m, rows] = torch.complex(L[i, j][0] / D[j], L[i, j][1] / D[j])
+
+    def result(self) -> DrawFactor | None:
+        if not self.ok:
+            return None
+        folded = self.scale.device.type == "cpu"
+        if folded:  # the CPU draw leaves columns 0 and W/2 (even W) unscaled: their sqrt 2 here
+            Wr = self.scale.shape[-2]
+            self.scale[..., :: Wr - 1 if self.W % 2 == 0 and Wr > 1 else Wr, :] *= math.sqrt(2)
+        return DrawFactor(self.scale, self.lower, folded, self.dc)
+
+
+def draw_factor(filt: torch.Tensor, W: int, row_block: int | None = None) -> DrawFactor | None:
+    """The :class:`DrawFactor` of a colour filter ``(B, C, C, H, W // 2 + 1)``; None where it does not
+    apply (one plane, a diagonal filter, or ``F F^H`` singular at a frequency other than DC:
+    the filter itself is then used).
+
+    The Cholesky factor is written out per entry, vectorised over the frequencies, in float64,
+    in blocks of rows. (:func:`sar_filter` with ``factor=True`` builds it inside its own block
+    loop, from the float64 values before their cast.)
+    """
+    if filt.dim() != 5 or filt.shape[1] < 2:
+        return None
+    B, C, _, H, Wr = filt.shape
+    if Wr != W // 2 + 1:
+        raise ValueError(f"filter has {Wr} columns, a width of {W} needs {W // 2 + 1}")
+    if row_block is None:
+        row_block = max(8, (8 << 20) // (16 * C * C * Wr * B))
+    fb = _FactorBuilder(B, C, H, W, filt.dtype, filt.device)
+    for r0 in range(0, H, row_block):
+        rows = slice(r0, min(H, r0 + row_block))
+        fb.add(filt[:, :, :, rows], rows)
+    return fb.result()
 
 
 @functools.lru_cache(maxsize=64)
@@ -937,7 +1102,8 @@ def _neg_rows(H: int, device) -> torch.Tensor:
 
 def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = None,
                    filt: torch.Tensor | None = None, noise: torch.Tensor | None = None,
-                   tol: float = DEFAULT_TOL, zero_mean: bool = True) -> torch.Tensor:
+                   tol: float = DEFAULT_TOL, zero_mean: bool = True,
+                   factor: DrawFactor | None = None) -> torch.Tensor:
     """Draw one field per batch entry: ``Y = IDFT(F_t · DFT(ε)) + mean`` (functional core).
 
     ``zero_mean=True`` drops the DC noise term, so the field's spatial mean is exactly
@@ -948,13 +1114,23 @@ def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = 
         returns ``(B, C, H, W)`` in ``params.dtype``; ``noise`` (optional) is the white unit
         noise ``ε`` of that shape; when not given its spectrum is drawn from ``generator``
         directly in the frequency domain (:func:`white_spectrum`), saving the forward FFT.
+        ``factor`` (optional, :func:`draw_factor` of ``filt``) draws the same random field
+        more cheaply; it is used only for drawn noise.
     """
     H, W = check_size(size)
     B, C = params.sigma2.shape
     dtype = params.coef.dtype  # params.dtype, without the dataclass walk (per-sample path)
     if filt is None:
         filt = sar_filter(params, (H, W), _complex_of(dtype), tol)
-    if noise is None:
+    y = None
+    if noise is None and factor is not None and (factor.dc or zero_mean):
+        e = _half_spectrum_noise((B, C, H, W), dtype, filt.device, generator, 1.0 / math.sqrt(2 * H * W),
+                                 None if factor.folded else True)
+        torch.view_as_real(e).mul_(factor.scale)
+        for j, u in zip(range(C - 2, -1, -1), factor.lower):  # column j of U, last first (in place)
+            e[:, j + 1:].addcmul_(u, e[:, j:j + 1])
+        y = e
+    elif noise is None:
         # Drawn at the scale that makes an unnormalised inverse FFT give the field:
         # sqrt(N / 2) (the spectrum of unit noise) times 1 / N (the inverse DFT). On the CPU the
         # inverse real FFT takes the Hermitian part of columns 0 and W/2 itself (tested), so
@@ -967,7 +1143,9 @@ def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = 
         raise ValueError("noise contains NaN/Inf values")
     else:
         e = torch.fft.rfft2(noise.to(dtype), norm="forward")
-    if filt.dim() == 4:
+    if y is not None:  # drawn through the factor
+        pass
+    elif filt.dim() == 4:
         y = filt * e
     else:
         y = filt[:, :, 0] * e[:, 0:1]
@@ -2088,6 +2266,14 @@ class SARSynthesizer(nn.Module):
     zero_mean : bool
         Make the spatial mean exactly ``params.mean`` (drop the DC noise term); see
         :func:`sar_synthesize`.
+    draw : {"filter", "cholesky"}
+        How drawn noise becomes the field. ``"filter"`` (default): through the SAR filter
+        itself. ``"cholesky"``: through the per-frequency Cholesky factor of the field's
+        cross-spectral density (:class:`DrawFactor`), the same random field with a third fewer
+        complex multiply-adds per sample, for a one-time factorisation when the filter is
+        built (measured at 512²×3 against one noise + rfft2 + irfft2: warm 0.88× instead of
+        0.94×, cold 6.9× instead of 4.3×; :class:`~torchbtf.data.TextureStream` uses it). A seed gives a different
+        image under each; explicit ``noise`` always goes through the filter.
 
     Shape:
         ``forward(params, size=(H, W), generator=None)`` → ``(B, C, H, W)`` in params' dtype.
@@ -2100,9 +2286,13 @@ class SARSynthesizer(nn.Module):
     torch.Size([1, 3, 128, 96])
     """
 
-    def __init__(self, tol: float = DEFAULT_TOL / 100, cache_size: int = 8, zero_mean: bool = True):
+    def __init__(self, tol: float = DEFAULT_TOL / 100, cache_size: int = 8, zero_mean: bool = True,
+                 draw: str = "filter"):
         super().__init__()
         _check_positive("tol", tol, zero=True)
+        if draw not in ("filter", "cholesky"):
+            raise ValueError(f"draw must be 'filter' or 'cholesky', got {draw!r}")
+        self.draw = draw
         self.tol = float(tol)
         self.zero_mean = bool(zero_mean)
         self.cache_size = int(cache_size)
@@ -2137,18 +2327,24 @@ class SARSynthesizer(nn.Module):
 
     def filter(self, params: SARParams, size) -> torch.Tensor:
         """The cached (or newly built) spectral filter for ``params`` at ``size``."""
-        size = check_size(size)
+        return self._entry(params, check_size(size))[0]
+
+    def _entry(self, params: SARParams, size) -> tuple:
+        """``(filter, its draw factor or None)``, cached together."""
         dtype = _complex_of(params.coef.dtype)
         key = self._content_key(params, size, dtype)
         if key in self._cache:
             self._cache.move_to_end(key)
             return self._cache[key]
-        F = sar_filter(params, size, dtype, self.tol)
+        if self.draw == "cholesky":
+            entry = sar_filter(params, size, dtype, self.tol, factor=True)
+        else:
+            entry = (sar_filter(params, size, dtype, self.tol), None)
         if self.cache_size > 0:
-            self._cache[key] = F
+            self._cache[key] = entry
             while len(self._cache) > self.cache_size:
                 self._cache.popitem(last=False)
-        return F
+        return entry
 
     def clear_cache(self) -> None:
         self._cache.clear()
@@ -2159,5 +2355,5 @@ class SARSynthesizer(nn.Module):
         if not isinstance(params, SARParams):
             raise TypeError(f"expected SARParams, got {type(params).__name__}")
         size = check_size(size)
-        return sar_synthesize(params, size, generator, filt=self.filter(params, size), noise=noise,
-                              zero_mean=self.zero_mean)
+        F, factor = self._entry(params, size)
+        return sar_synthesize(params, size, generator, filt=F, noise=noise, zero_mean=self.zero_mean, factor=factor)
