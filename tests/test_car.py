@@ -376,3 +376,29 @@ def test_band_limit_factor():
     ys = torch.cat([car_synthesize(pc, (64, 64), generator=_gen(50 + s)) for s in range(4)])
     per = power_spectrum_distance(ys.clamp(0, 1), c.expand_as(ys), per_channel=True).mean(0)
     assert float(per.max()) < 1.5, per
+
+
+@pytest.mark.parametrize("size,window", [((40, 40), None), ((41, 37), None), ((64, 50), (40, 40)), ((63, 63), (40, 40))])
+def test_noise_calibration_on_the_half_grid_is_the_full_grid_sum(size, window):
+    # calibrate_noise_cov sums Re(F_ij conj F_ik) over the rfft half grid with twin weights:
+    # the full grid's sum (F_{-t} = conj F_t), checked against the plain full-grid formula.
+    from torchbtf.models.car import _det_inv, _fejer, calibrate_noise_cov, car_transfer
+    from torchbtf.models.spectral import _radial_filter
+
+    x = torch.rand(2, 3, 40, 40, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    sup = Support.nearest(3, planes=3, kind="causal")
+    p = CAREstimator(sup, stabilize=True)(x)
+    coef, cov, radial = p.coef, p.noise_cov, p.radial
+    H, W = size
+    _, inv = _det_inv(car_transfer(coef, sup, (H, W)))
+    inv = _radial_filter(radial, (H, W)).to(inv.dtype) @ inv
+    if window is None:
+        wt = torch.ones(H, W, dtype=torch.float64)
+        wt[0, 0] = 0
+    else:
+        wt = 1 - _fejer(window[0], H, "cpu")[:, None] * _fejer(window[1], W, "cpu")[None, :]
+    M = torch.einsum("bhwij,bhwik,hw->bijk", inv, inv.conj(), wt.to(inv.dtype)).real / (H * W)
+    ref = torch.einsum("bijk,bjk->bi", M, cov)
+    err = calibrate_noise_cov(coef, cov, sup, size, torch.ones(2, 3, dtype=torch.float64), iters=0,
+                              window=window, radial=radial)[1]
+    torch.testing.assert_close(1 + err, ref, atol=1e-14, rtol=1e-13)

@@ -48,7 +48,9 @@ def test_batched_fit_equals_single_fits(name):
     p = fm.fit(x)
     for b in range(3):
         q = fm.fit(x[b:b + 1])
-        torch.testing.assert_close(p.select(b).coef, q.coef, atol=1e-12, rtol=0)
+        # 1e-10: a stabilizing shrink's secant steps (region.shrink) land anywhere within its
+        # precision (2^-30 / 16 ≈ 6e-11 for the GMRF) and batched determinants round differently.
+        torch.testing.assert_close(p.select(b).coef, q.coef, atol=1e-10, rtol=0)
     cat = type(p).cat([p.select(0), p.select(1), p.select(2)])
     assert torch.equal(cat.coef, p.coef)
 
@@ -133,3 +135,56 @@ def test_one_constant_plane_rule_for_every_model(name):
     assert torch.isfinite(p.coef).all()
     with pytest.raises(ValueError, match="constant"):
         fm.fit((0.5 + 1e-9 * noise).float())
+
+
+def test_moisan_crop_density_is_the_expected_crop_periodogram():
+    # Two coupled channels on a 2H × 2W torus (its covariance exactly), H × W crops: the
+    # formula against 40000 Monte Carlo crops, and far from the crops' plain periodogram.
+    import math
+
+    from torchbtf.models.spectral import moisan_crop_density, periodic_component
+
+    H, W = 10, 9
+    f1, f2 = torch.fft.fftfreq(2 * H, dtype=torch.float64), torch.fft.fftfreq(2 * W, dtype=torch.float64)
+    fr = torch.sqrt(f1[:, None] ** 2 + f2[None, :] ** 2)
+    h1, h2 = 1 / (0.003 + fr ** 2) ** 0.75, 0.5 / (0.01 + fr ** 2) ** 0.5
+    shift = torch.exp(-2j * math.pi * (2 * f1[:, None] + f2[None, :]))  # a lagged coupling
+    A = torch.zeros(2, 2, 2 * H, 2 * W, dtype=torch.complex128)
+    A[0, 0], A[1, 0], A[1, 1] = h1, 0.6 * h1 * shift, 0.7 * h2
+    S = torch.einsum("ikhw,jkhw->ijhw", A, A.conj())
+    K = moisan_crop_density(torch.fft.ifft2(S).real, H, W)
+    n = 40000
+    e = torch.fft.fft2(torch.randn(n, 2, 2 * H, 2 * W, generator=torch.Generator().manual_seed(0), dtype=torch.float64))
+    y = torch.fft.ifft2(torch.einsum("ikhw,nkhw->nihw", A, e)).real[..., 3:3 + H, 5:5 + W]
+    P = torch.fft.fft2(periodic_component(y))
+    emp = torch.einsum("nihw,njhw->ijhw", P, P.conj()) / n / (H * W)
+    scale = torch.sqrt(K[0, 0].real * K[1, 1].real)
+    err = ((emp - K).abs() / scale)[..., 1:, :]  # (DC: the mean, no smooth part)
+    assert float(err.median()) < 2 / math.sqrt(n) and float(err.max()) < 8 / math.sqrt(n)
+    Pc = torch.fft.fft2(y)
+    plain = torch.einsum("nihw,njhw->ijhw", Pc, Pc.conj()) / n / (H * W)
+    assert float(((plain - K).abs() / scale).max()) > 1.0
+    with pytest.raises(ValueError, match="needs covariance lags"):
+        moisan_crop_density(torch.zeros(1, 1, 2 * H - 2, 2 * W), H, W)
+
+
+def test_band_fit_matches_a_blurred_crops_moisan_spectrum(monkeypatch):
+    # A grey blurred crop: with the correction rounds the model's crops have the crop's Moisan
+    # ring powers at the high rings (spectral.moisan_crop_density); without, they are 2-4 dB above.
+    from torchbtf.models import sar
+    from torchbtf.models.spectral import moisan_crop_density, periodic_component
+    from torchbtf.textures import real_texture
+
+    x = real_texture("grass", "blur", 64, crop=0, dtype=torch.float64)
+    z = periodic_component(x - x.mean())
+    ti, tw = sar._ring_index(sar._radial_freq((64, 64), x.device), 64)
+    target = sar._ring_means(torch.fft.rfft2(z[:, 0]).abs() ** 2 / 64 ** 2, ti, tw)[0]
+    gaps = {}
+    for rounds in (0, 3):
+        monkeypatch.setattr(sar, "MOISAN_ROUNDS", rounds)
+        p = sar.SAREstimator(stabilize=True)(x)
+        F = sar.sar_filter(p, (128, 128)).reshape(1, -1, 128, 65)[:, 0]
+        cov = torch.fft.irfft2(F.abs() ** 2, s=(128, 128))[:, None, None]
+        K = moisan_crop_density(cov, 64, 64)[:, 0, 0, :, :33].real
+        gaps[rounds] = (10 * torch.log10(sar._ring_means(K, ti, tw)[0] / target)).abs()[0, 8:16]
+    assert float(gaps[0].max()) > 1.5 and float(gaps[3].max()) < 0.5 * float(gaps[0].max())

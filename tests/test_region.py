@@ -147,3 +147,50 @@ def test_shrink_into_equals_contains_then_shrink():
     c = region.shrink_into(coef, samples=8, steps=8)
     assert torch.equal(c >= 1, inside) and bool((~inside).any())
     assert torch.equal(c[~inside], region.shrink(coef[~inside], samples=8, steps=8))
+
+
+def test_contains_is_the_point_test_where_there_is_one():
+    # The path from 0 can never accept a point the point test rejects (its last sample is the
+    # point): contains skips the walk, with the same answers as point test or walk.
+    _, region = _full1_region()
+    g = torch.Generator().manual_seed(7)
+    coef = 0.3 * torch.randn(12, 39, generator=g, dtype=torch.float64)
+    walk = region._point_ok(region.det(coef), region.tol) | (region.shrink(coef, steps=0) >= 1)
+    got = region.contains(coef)
+    assert torch.equal(got, walk) and bool(got.any()) and bool((~got).any())
+
+
+def _bisection(region, coef, tol, samples=16, steps=24):
+    """The plain bisection of the path check (the reference of the shrink's secant steps)."""
+    ray = region._ray(coef)
+    good = torch.zeros(coef.shape[0], dtype=torch.float64)
+    for k in range(1, samples + 1):
+        c = torch.full_like(good, k / samples)
+        if not bool((region._path_ok(ray, good, c, ray(good), ray(c), tol) & region._winding_ok(ray(c))).all()):
+            break
+        good = c
+    hi = good + 1 / samples
+    for _ in range(steps):
+        mid = 0.5 * (good + hi)
+        ok = region._path_ok(ray, good, mid, ray(good), ray(mid), tol) & region._winding_ok(ray(mid))
+        good, hi = torch.where(ok, mid, good), torch.where(ok, hi, mid)
+    return good
+
+
+def test_shrink_finds_a_near_unit_root_boundary_to_bisection_precision_in_fewer_checks():
+    # A colour SAR just outside: the failure is a small |det| (the secant steps' case).
+    _, region = _full1_region()
+    coef = 0.3 * torch.randn(1, 39, generator=torch.Generator().manual_seed(2), dtype=torch.float64)
+    c0 = float(region.shrink(coef, tol=1e-6))
+    coef = coef * c0 * 1.02  # the boundary at c ≈ 0.98
+    calls = []
+    wind = region._winding_ok
+    region._winding_ok = lambda d, strict=False: calls.append(1) or wind(d, strict)  # one per trial point
+    c = region.shrink(coef, tol=1e-6)
+    n_secant = len(calls)
+    region._winding_ok = wind
+    ref = _bisection(region, coef, 1e-6)
+    eps = 2.0 ** -24 / 16
+    assert abs(float(c) - float(ref)) <= 2 * eps and 0.9 < float(c) < 1.0
+    assert bool(region.contains(coef * c, tol=1e-6)) and not bool(region.contains(coef * (c + 2 * eps), tol=1e-6))
+    assert n_secant <= 16 + 14  # the samples + 24 bisection steps would be 16 + 24 trial points

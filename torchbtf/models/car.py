@@ -30,7 +30,13 @@ from .base import (
     check_texture,
 )
 from .region import StationaryRegion
-from .spectral import _radial_filter, fit_colour_band, kl_basis, kl_inverse
+from .spectral import (
+    _radial_filter,
+    fit_colour_band,
+    half_weights,
+    kl_basis,
+    kl_inverse,
+)
 
 __all__ = [
     "CAREstimator",
@@ -278,17 +284,26 @@ def calibrate_noise_cov(coef: torch.Tensor, cov: torch.Tensor, support: Support,
         coef ``(B, T)``, cov ``(B, C, C)``, target ``(B, C)``.
     """
     H, W = check_size(size)
-    _, inv = _det_inv(car_transfer(coef, support, (H, W)))  # (B, H, W, C, C)
-    Mr = _radial_filter(radial, (H, W))
+    Wr = W // 2 + 1
+    # On the rfft half grid: F_{-t} = conj F_t (real coefficients, a radial M), so each term
+    # Re(F_ij conj F_ik) of the full-grid sum is its twin's; the column weights count twins.
+    _, inv = _det_inv(car_transfer(coef, support, (H, W), half=True))  # (B, H, Wr, C, C)
+    Mr = _radial_filter(radial, (H, W), half=True)
     if Mr is not None:
         inv = Mr.to(inv.dtype) @ inv
     if window is None:
-        wt = torch.ones(H, W, dtype=torch.float64, device=coef.device)
+        wt = torch.ones(H, Wr, dtype=torch.float64, device=coef.device)
         wt[0, 0] = 0  # DC excluded
     else:  # the expected sample variance of an h×w window of the stationary field
-        wt = 1 - _fejer(window[0], H, coef.device)[:, None] * _fejer(window[1], W, coef.device)[None, :]
-    # M[b, i, j, k] = (1/N) Σ_t wt_t Re(F_ij conj(F_ik)): implied_i = Σ_jk M_ijk Σ_jk.
-    M = torch.einsum("bhwij,bhwik,hw->bijk", inv, inv.conj(), wt.to(inv.dtype)).real / (H * W)
+        wt = 1 - _fejer(window[0], H, coef.device)[:, None] * _fejer(window[1], W, coef.device)[None, :Wr]
+    wt = wt * half_weights(W, coef.device)[None, :]
+    # M[b, i, j, k] = (1/N) Σ_t wt_t Re(F_ij conj(F_ik)): implied_i = Σ_jk M_ijk Σ_jk. Per (b, i)
+    # the Gram matrix of the rows' real and imaginary parts over the grid, weighted: one bmm.
+    B, C = inv.shape[0], inv.shape[-1]
+    X = torch.view_as_real(inv.transpose(-1, -2).contiguous())  # (B, H, Wr, C_k, C_i, 2)
+    X = X.permute(0, 4, 1, 2, 5, 3).reshape(B * C, -1, C)  # (B·C_i, H·Wr·2, C_j)
+    wx = X * wt.repeat_interleave(2, -1).reshape(1, -1, 1).to(X.dtype)
+    M = (wx.transpose(1, 2) @ X).reshape(B, C, C, C) / (H * W)
     S = cov.to(torch.float64)
     t = target.to(torch.float64)
 
@@ -750,9 +765,17 @@ def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, c
     raw = x.to(torch.float64) - x.to(torch.float64).mean((-2, -1), keepdim=True)
     if basis is not None:  # pca2d: the model's planes are the KL components
         raw = torch.einsum("bck,bchw->bkhw", basis.to(torch.float64), raw)
-    _, inv = _det_inv(car_transfer(coef, support, (min(H, BAND_GRID), min(W, BAND_GRID)), half=True))
+    bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
+    chol = torch.linalg.cholesky(cov.to(torch.float64))[:, None, None]
 
-    return fit_colour_band(raw, inv @ torch.linalg.cholesky(cov.to(torch.float64)).to(inv.dtype)[:, None, None])
+    def filt(size):
+        inv = _det_inv(car_transfer(coef, support, size, half=True))[1]
+        return inv @ chol.to(inv.dtype)
+
+    # Not the crop's Moisan spectrum as the target (spectral.moisan_crop_density), unlike the SAR's
+    # and GMRF's grey fits: measured on benchmarks/real_textures.py (grey crops, 3 rounds) it
+    # helped blur (median 1.66 → 1.38 dB) but broke the native brick (0.98 → 2.14 dB).
+    return fit_colour_band(raw, filt(bgrid))
 
 
 # ---------------------------------------------------------------------------- synthesis

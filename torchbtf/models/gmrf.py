@@ -483,9 +483,14 @@ def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor, coef: to
     H, W = x.shape[-2:]
     raw = kl_forward(x.to(torch.float64), mean.to(torch.float64), basis.to(torch.float64))
     bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
-    den = gmrf_denominator(coef, support, bgrid)
-    F = torch.diag_embed((sigma2.to(torch.float64)[..., None, None] / den).sqrt().permute(0, 2, 3, 1))
-    return fit_colour_band(raw, F.to(torch.complex128))
+    def filt(size):
+        den = gmrf_denominator(coef, support, size)
+        return torch.diag_embed((sigma2.to(torch.float64)[..., None, None] / den).sqrt().permute(0, 2, 3, 1))
+
+    # One plane: the crop's Moisan spectrum as the target (spectral.moisan_crop_density), as the
+    # SAR's gains; colour crops: not (sar.COLOUR_MOISAN).
+    fine = filt((2 * H, 2 * W)).to(torch.complex128) if raw.shape[1] == 1 and bgrid == (H, W) else None
+    return fit_colour_band(raw, filt(bgrid).to(torch.complex128), fine=fine)
 
 
 def _colour_scale(radial: torch.Tensor, coef: torch.Tensor, sigma2: torch.Tensor, support: Support, basis: torch.Tensor,

@@ -46,6 +46,10 @@ def min_abs(d: torch.Tensor) -> torch.Tensor:
     return d.abs().flatten(1).amin(1).to(torch.float64)
 
 
+# Elements per batch chunk of the grid-wide passes of the winding test (cache-sized).
+_CHUNK = 1 << 17
+
+
 def check_grid(size: tuple[int, int] | None = None, radius: int = 1, factor: int = 2,
                min_n: int = 64, max_n: int = 512) -> tuple[int, int]:
     """The oversampled frequency grid on which membership of the region is checked.
@@ -341,6 +345,9 @@ class StationaryRegion:
         def winding(v: torch.Tensor, dim: int) -> torch.Tensor:
             if v.shape[dim] == 0 or v.numel() == 0:
                 return torch.zeros(B, dtype=torch.float64, device=d.device)
+            per = max(1, _CHUNK // max(1, v[0].numel()))
+            if v.shape[0] > per:  # a few images at a time: the ~8 passes stay in cache (2.5x at 20 × 512²)
+                return torch.cat([winding(v[i:i + per], dim) for i in range(0, v.shape[0], per)])
             # angle(roll(v) · conj(v)) from contiguous real planes: the same products and sums
             # as the complex multiply, and atan2 of real tensors is ~3x faster than the
             # complex angle (measured bit-equal phases).
@@ -478,10 +485,17 @@ class StationaryRegion:
         passing 0) for complex determinants with a ``layout``, ``det ≥ tol`` everywhere for
         real ones. The second test accepts fits whose straight path from 0 passes a zero pair
         that has vanished again.
+
+        Where the point test exists (real determinants, complex ones with a ``layout``) the
+        path test cannot accept a point the point test rejects: its last sample is the point,
+        whose chord end ``|det| < tol``, winding number or real value of the wrong sign (reached
+        from ``det(0) = 1`` through 0: a chord through 0) fails it too. So the path is only
+        walked for regions without a point test.
         """
         tol = self.tol if tol is None else float(tol)
-        end = self._point_ok(self.det(coef), tol)
-        if bool(end.all()):
+        d = self.det(coef)
+        end = self._point_ok(d, tol)
+        if bool(end.all()) or self.layout is not None or not d.is_complex():
             return end
         return end | (self.shrink(coef, tol, samples, steps=0) >= 1)
 
@@ -513,7 +527,8 @@ class StationaryRegion:
         """Largest factor ``c ∈ [0, 1]`` per entry with the segment ``0 → c·coef`` in the region.
 
         The path ``0 → coef`` is checked at ``samples`` points; the first failing interval is
-        refined by ``steps`` bisections (each checking the path from the last good point), so
+        refined to the precision of ``steps`` bisections (each trial checking the path from the
+        last good point; safeguarded secant steps where the failure is a small ``|det|``), so
         the result is on the valid side, within ``2**-steps / samples`` of the boundary.
         ``accept(c) -> (B,) bool`` is an extra condition of the model (e.g. the CAR recursion's
         spectral radius, SAR's variance ratio), assumed to hold up to some ``c`` and fail
@@ -543,14 +558,47 @@ class StationaryRegion:
         if accept is not None and todo.any():
             todo &= accept(good)  # where the extra condition binds first, the edge needs no precision
         if todo.any() and steps > 0:
+            # The bracket good (valid) < hi (invalid) is narrowed to the bisection's precision
+            # (width · 2^-steps) by Illinois (modified regula falsi) steps on
+            # f(c) = min |det| − tol where hi failed by a small value (f < 0): a near-unit-root
+            # fit's boundary in about a third of the checks. A bisection step is taken instead
+            # where f(hi) ≥ 0 (a chord or winding failure) or the last three steps did not
+            # halve the bracket. Every trial is checked exactly as a bisection's mid-point
+            # would be, so the result has the same guarantee (valid, within the precision);
+            # the point found within it follows f's rounding (a batch may differ from a single
+            # entry by up to the precision).
             d_good = ray(good)
-            for _ in range(steps):
-                mid = torch.where(todo, 0.5 * (good + hi), good)
+            f_good = min_abs(d_good) - tol
+            f_hi = min_abs(ray(hi)) - tol
+            eps = (hi - good) * 2.0 ** -steps
+            hist = [hi - good] * 3  # the bracket's widths over the last three steps
+            last = torch.zeros_like(todo, dtype=torch.int8)  # 1: good moved last, −1: hi moved last
+            ga, gb = f_good.clone(), f_hi.clone()  # the Illinois-weighted end values
+            for _ in range(3 * steps):
+                w = hi - good
+                active = todo & (w > eps)
+                if not bool(active.any()):
+                    break
+                sec = good + w * ga / (ga - gb).clamp_min(1e-300)
+                sec = torch.minimum(torch.maximum(sec, good + 0.5 * eps), hi - 0.5 * eps)
+                use = (f_hi < 0) & (f_good > 0) & (w <= 0.5 * hist[0])
+                mid = torch.where(active, torch.where(use, sec, 0.5 * (good + hi)), good)
                 d_mid = ray(mid)
                 ok = self._path_ok(ray, good, mid, d_good, d_mid, tol) & self._winding_ok(d_mid)
-                good = torch.where(todo & ok, mid, good)
-                hi = torch.where(todo & ~ok, mid, hi)
-                d_good = torch.where((todo & ok).view(-1, *[1] * (d_mid.dim() - 1)), d_mid, d_good)
+                f_mid = min_abs(d_mid) - tol
+                hist = hist[1:] + [w]
+                up, down = active & ok, active & ~ok
+                # Illinois: an end kept twice in a row has its weight halved.
+                gb = torch.where(up & (last == 1), 0.5 * gb, gb)
+                ga = torch.where(down & (last == -1), 0.5 * ga, ga)
+                good = torch.where(up, mid, good)
+                f_good = torch.where(up, f_mid, f_good)
+                ga = torch.where(up, f_mid, ga)
+                hi = torch.where(down, mid, hi)
+                f_hi = torch.where(down, f_mid, f_hi)
+                gb = torch.where(down, f_mid, gb)
+                last = torch.where(up, 1, torch.where(down, -1, last)).to(torch.int8)
+                d_good = torch.where(up.view(-1, *[1] * (d_mid.dim() - 1)), d_mid, d_good)
         if accept is not None:
             fail = ~accept(good)
             if fail.any():

@@ -44,10 +44,12 @@ from .base import (
 )
 from .region import StationaryRegion, check_grid, min_abs
 from .spectral import (
+    MOISAN_ROUNDS,
     fit_colour_band,
     kl_basis,
     kl_forward,
     kl_inverse,
+    moisan_crop_density,
     periodic_component,
 )
 from .spectral import half_weights as _half_weights
@@ -95,6 +97,13 @@ BAND_GRID = 96
 # with two crops' std at 0.89x, 0.5 gives 1.20 / 1.11 / 1.92 / 1.44 with every std in 0.9-1.1.
 BAND_SMOOTH_SHARE = 0.5
 BAND_FORMS = ("matrix", "gains")
+# The crop's Moisan spectrum as the colour matrix factor's target (fit_colour_band's ``fine``):
+# off. Measured on benchmarks/real_textures.py (4 colour crops, 3 rounds): the distance of a
+# central crop of a 4x larger synthesis (the like-for-like comparison) fell on blur
+# (immunohistochemistry 2.45 → 0.73 dB, chelsea 3.12 → 2.18), but the torus synthesis'
+# median rose on native (0.87 → 0.98: immunohistochemistry 0.71 → 0.93, worse on both
+# measures) and JPEG (0.85 → 0.99). The per-component gains (grey crops) use it (MOISAN_ROUNDS).
+COLOUR_MOISAN = False
 # The colour matrix factor matches the lowest ring (with the smooth share) exactly: on crops whose
 # variance then sits in a handful of frequencies (coffee: half of it at |f| = 1/96) a few draws'
 # std scatters. Measured on coffee blur (96², 4 seeds): share 0.5 / 0.25 / 0 gave spread 9-10 /
@@ -1990,14 +1999,45 @@ class SAREstimator(nn.Module):
                 sigma2 = s2
                 g = fit_radial_gain(band_model(sigma2), bgrid, target=tg, start=g.reshape(B * C, -1)
                                     ).reshape(B, C, -1)
+            if bgrid == tuple(z.shape[-2:]) and MOISAN_ROUNDS:
+                g = moisan_rounds(coef, sigma2, g, band_model, tg, rot is None)
             return g, _inverse_power(coef, support, grid, radial=g, radial_basis=rbasis,
                                      rotated=rot if grid == bgrid else None)
+
+        def moisan_rounds(coef, sigma2, g, band_model, tg, diag):
+            # The crop's ring powers are those of its Moisan periodic component: the model's
+            # crops should have them, not the model's density (spectral.moisan_crop_density).
+            # Each round moves the target by the gap between the two and refits the gains.
+            H2, W2 = 2 * bgrid[0], 2 * bgrid[1]
+            if diag:
+                lam = sar_transfer(coef, support, (H2, W2))
+                a2f = _abs2(torch.diag_embed(1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2))
+            else:
+                a2f = _abs2(_rotated_inverse(coef, support, (H2, W2), basis=rbasis)[0])
+            base = (a2f * sigma2.to(torch.float64)[:, None, :, None, None]).sum(2).reshape(B * C, H2, -1)
+            ff = _radial_freq((H2, W2), coef.device)
+            ti, tw = _ring_index(_radial_freq(bgrid, coef.device), bgrid[1])
+            t0, wt = tg
+            for _ in range(MOISAN_ROUNDS):
+                Sf = base * radial_gain(g.reshape(B * C, -1), ff)
+                cov = torch.fft.irfft2(Sf, s=(H2, W2))[:, None, None]
+                Kc = moisan_crop_density(cov, *bgrid)[:, 0, 0, :, : bgrid[1] // 2 + 1].real
+                Kk, Sk = _ring_means(Kc, ti, tw)[0], _ring_means(Sf[:, ::2, ::2], ti, tw)[0]
+                add = Sk + t0 - Kk
+                t = torch.where(add > 0.1 * t0, add, t0 * Sk / Kk.clamp_min(1e-300))
+                g = fit_radial_gain(band_model(sigma2), bgrid, target=(t, wt), start=g.reshape(B * C, -1)
+                                    ).reshape(B, C, -1)
+            return g
 
         def fit_colour(coef, sigma2, share, i=slice(None)):
             # Ring cross-spectra of M Λ^{-1} Σ^{1/2} matched to the periodic planes' (spectral.fit_colour_band).
             inv = _rotated_inverse(coef[i], support, bgrid)[0]
-            R = fit_colour_band(z_raw[i], (inv * sigma2[i].to(torch.float64).sqrt()[:, None, :, None, None]
-                                           ).permute(0, 3, 4, 1, 2), periodic=z[i], smooth_share=share[i])
+            sq = sigma2[i].to(torch.float64).sqrt()[:, None, :, None, None]
+            fine = None
+            if COLOUR_MOISAN and bgrid == tuple(z.shape[-2:]):  # (spectral.moisan_crop_density)
+                fine = (_rotated_inverse(coef[i], support, (2 * bgrid[0], 2 * bgrid[1]))[0] * sq).permute(0, 3, 4, 1, 2)
+            R = fit_colour_band(z_raw[i], (inv * sq).permute(0, 3, 4, 1, 2), periodic=z[i], smooth_share=share[i],
+                                fine=fine)
             return R, _inverse_power(coef[i], support, grid, radial=R, rotated=inv if grid == bgrid else None)
 
         if colour:

@@ -18,6 +18,7 @@ __all__ = [
     "kl_basis",
     "kl_forward",
     "kl_inverse",
+    "moisan_crop_density",
     "periodic_component",
     "periodic_spectrum",
 ]
@@ -109,6 +110,67 @@ def _smooth_spectrum(u: torch.Tensor) -> torch.Tensor:
     return s_hat
 
 
+def moisan_crop_density(c: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """Expected cross-periodogram of the Moisan periodic components of an ``H × W`` crop.
+
+    For a stationary field with cross-covariances ``c_ij(Δ) = E[u_i(t + Δ) u_j(t)]`` the
+    periodic component ``p = u − s`` of a crop (:func:`periodic_component`) is linear in the
+    crop, so ``K_ij(k) = E[p̂_i(k) p̂_j(k)*] / (HW)`` is a sum of covariance terms: with
+    ``α = 1 − e^{iθ}``, ``β = 1 − e^{iφ}`` (``θ = 2πq/H``, ``φ = 2πr/W``), ``b = 1 / (2cos θ +
+    2cos φ − 4)`` (0 at DC) and the smooth part ``ŝ = b (α R̂ + β Ĉ)`` driven by the row jumps
+    ``R̂`` (last row − first) and the column jumps ``Ĉ``::
+
+        HW·K = E[ûû*] − E[ûŝ*] − E[ŝû*] + E[ŝŝ*]
+
+    each a (folded) DFT of ``c`` weighted by the number of pixel pairs at a lag: ``O(HW log)``.
+    A crop's Moisan spectrum is *not* the field's density: on a band-limited (blurred) crop
+    the border jumps' leakage lifts its highest rings by 2-4 dB. So a model fitted to a crop's
+    Moisan spectrum ``T`` should satisfy ``K(S) = T`` (:func:`fit_colour_band`). Checked
+    against Monte Carlo crops (tests).
+
+    Shape:
+        ``c (..., C, C, G1, G2)`` real, lag ``Δ`` at index ``Δ mod G`` (a torus covariance on a
+        grid with ``G1 ≥ 2H − 1``, ``G2 ≥ 2W − 1``: e.g. ``irfft2`` of the density on the doubled
+        grid) → complex ``(..., C, C, H, W)`` on the crop's full DFT grid.
+    """
+    G1, G2 = c.shape[-2:]
+    if G1 < 2 * H - 1 or G2 < 2 * W - 1:
+        raise ValueError(f"a {H}x{W} crop needs covariance lags up to ({H - 1}, {W - 1}): a grid of at least "
+                         f"({2 * H - 1}, {2 * W - 1}), got ({G1}, {G2})")
+    dt, dev = c.dtype, c.device
+    dn, dx = torch.arange(1 - H, H, device=dev), torch.arange(1 - W, W, device=dev)
+    n, x = torch.arange(H, device=dev), torch.arange(W, device=dev)
+    tn, tx = (H - dn.abs()).to(dt), (W - dx.abs()).to(dt)  # pixel pairs at each lag
+
+    def fold(v: torch.Tensor, m: int, dim: int) -> torch.Tensor:  # lags −(m−1)..(m−1) summed mod m
+        v = v.movedim(dim, -1)
+        out = v.new_zeros(*v.shape[:-1], m).index_add_(v.dim() - 1, torch.arange(1 - m, m, device=dev) % m, v)
+        return out.movedim(-1, dim)
+
+    def at(rows, cols):  # c at lag rows (·) × cols (·)
+        return c[..., rows % G1, :][..., cols % G2]
+
+    UU = torch.fft.fft2(fold(fold(at(dn, dx) * tn[:, None] * tx, H, -2), W, -1))
+    RR = torch.fft.fft(fold((2 * at(dn[H - 1:H], dx) - at(dn[-1:], dx) - at(dn[:1], dx))[..., 0, :] * tx, W, -1))
+    CC = torch.fft.fft(fold((2 * at(dn, dx[W - 1:W]) - at(dn, dx[-1:]) - at(dn, dx[:1]))[..., 0] * tn, H, -1))
+    G = (at(H - 1 - n, x - W + 1) - at(H - 1 - n, x) - at(-n, x - W + 1) + at(-n, x))  # E[row jump(x) col jump(n)]
+    RC = torch.fft.ifft(torch.fft.fft(G, dim=-1), dim=-2) * H  # Σ G(n, x) e^{−iφx + iθn}
+    UR = torch.fft.fft(torch.fft.fft(fold((at(n - H + 1, dx) - at(n, dx)) * tx, W, -1), dim=-1), dim=-2)
+    UC = torch.fft.fft(torch.fft.fft(fold((at(dn, x - W + 1) - at(dn, x)) * tn[:, None], H, -2), dim=-2), dim=-1)
+    q = 2 * math.pi * torch.arange(H, dtype=dt, device=dev) / H
+    r = 2 * math.pi * torch.arange(W, dtype=dt, device=dev) / W
+    al, be = (1 - torch.exp(1j * q))[:, None], (1 - torch.exp(1j * r))[None, :]
+    den = 2 * torch.cos(q)[:, None] + 2 * torch.cos(r)[None, :] - 4
+    den[0, 0] = 1.0
+    b = 1 / den
+    b[0, 0] = 0.0
+    tr = lambda v: v.transpose(-3, -4)
+    SS = (b * b) * ((al.abs() ** 2) * RR[..., None, :] + (be.abs() ** 2) * CC[..., :, None]
+                    + al * be.conj() * RC + be * al.conj() * tr(RC).conj())
+    US = b * (al.conj() * UR + be.conj() * UC)  # E[û_i ŝ_j*] (b is real)
+    return (UU - US - tr(US).conj() + SS) / (H * W)
+
+
 def half_weights(W: int, device) -> torch.Tensor:
     """Multiplicity of each rfft column in the full grid (1 for the self-conjugate ones)."""
     w = torch.full((W // 2 + 1,), 2.0, dtype=torch.float64, device=device)
@@ -145,6 +207,14 @@ def _radial_filter(radial: torch.Tensor | None, size, half: bool = False) -> tor
     return R[:, lo] * (1 - t) + R[:, hi] * t
 
 
+# Rounds of the band fits' correction for the crop's Moisan spectrum (moisan_crop_density):
+# fit_colour_band's ``fine`` and the SAR's per-component gains. Measured (benchmarks/
+# real_textures.py, SAR, 96² crops, median spec dB native/upsample2/blur/JPEG): the gains'
+# rounds (the grey crops) 0.87 / 1.11 / 1.81 / 0.85 → 0.87 / 0.96 / 1.38 / 0.85; 3 rounds
+# gain most of it (6: within 0.05 dB).
+MOISAN_ROUNDS = 3
+
+
 def _sym_sqrt(A: torch.Tensor, inverse: bool = False, both: bool = False):
     """``A^{±1/2}`` of symmetric PSD ``(..., C, C)`` (eigenvalues floored at 1e-12 of the largest).
 
@@ -161,7 +231,8 @@ def _sym_sqrt(A: torch.Tensor, inverse: bool = False, both: bool = False):
 
 
 def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodic: torch.Tensor | None = None,
-                    smooth_share: float | torch.Tensor | None = None) -> torch.Tensor:
+                    smooth_share: float | torch.Tensor | None = None, fine: torch.Tensor | None = None,
+                    rounds: int = MOISAN_ROUNDS) -> torch.Tensor:
     """The colour band-limit factor ``radial (B, K, C, C)`` of a model with synthesis filter ``Fm``.
 
     ``raw (B, C, H, W)``: the zero-mean training planes; ``Fm``: the model's synthesis filter
@@ -179,6 +250,15 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     The estimators then fold one amplitude per plane into the rows (the exact variance).
     ``periodic``: the planes' periodic components when already computed (or the planes
     themselves, for a toroidal sample: no smooth part). Shared by the SAR, CAR and GMRF.
+
+    ``fine``: the model's filter ``F`` on the rfft half grid of the doubled crop ``(2H, 2W)``
+    (complex ``(B, 2H, W + 1, C, C)``; only for crops within the band grid). The target is the
+    crop's *Moisan* spectrum, which is not the material's density but
+    :func:`moisan_crop_density` of it; so ``rounds`` times the target is moved, per ring, by
+    the gap between the model's density and its crops' expected Moisan spectrum
+    (``T ← ring(S) + T⁰ − ring(K(S))``, or the congruence ``T ← X ring(S) X`` with
+    ``X ring(K(S)) X = T⁰`` where that difference is not positive definite) and the factor refitted:
+    the model's crops then have the crop's Moisan spectrum.
     """
     from .sar import (
         BAND_GRID,
@@ -217,12 +297,40 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     S0 = S0.new_zeros(B, A.shape[1], C, C).index_add_(1, inv, S0)  # (B, R, C, C)
     valid = (tw > 0) & (msum > 0)
     Rt = T.new_zeros(B, K, C, C) + torch.eye(C, dtype=torch.float64, device=T.device)
-    for _ in range(iters):
-        Mu = (Rt.permute(0, 2, 3, 1).reshape(B * C * C, K) @ interp).reshape(B, C, C, -1).permute(0, 3, 1, 2)
-        S = torch.einsum("kr,brij->bkij", A, Mu @ S0 @ Mu.transpose(-1, -2))
-        Sh, Si = _sym_sqrt(S, both=True)
-        X = Si @ _sym_sqrt(Sh @ T @ Sh) @ Si
-        Rt = torch.where(valid[None, :, None, None], X @ Rt, Rt)
+
+    def fixed_point(Rt, T):
+        for _ in range(iters):
+            Mu = (Rt.permute(0, 2, 3, 1).reshape(B * C * C, K) @ interp).reshape(B, C, C, -1).permute(0, 3, 1, 2)
+            S = torch.einsum("kr,brij->bkij", A, Mu @ S0 @ Mu.transpose(-1, -2))
+            Sh, Si = _sym_sqrt(S, both=True)
+            X = Si @ _sym_sqrt(Sh @ T @ Sh) @ Si
+            Rt = torch.where(valid[None, :, None, None], X @ Rt, Rt)
+        return Rt
+
+    Rt = fixed_point(Rt, T)
+    if fine is not None and rounds > 0 and bgrid == (H, W):
+        T0 = T
+        ri = idx.clamp_min(0)
+        Ff = fine.to(torch.complex128).reshape(B, 2 * H, W + 1, C, C)
+
+        def ring_real(v):  # (B, H, Wr, C, C) → ring means of the real part (B, K, C, C)
+            out = v.real.new_zeros(B, K, C * C).index_add_(1, ri, v.real.reshape(B, -1, C * C) * wt[None, :, None])
+            return (out / tw.clamp_min(1e-300)[None, :, None]).reshape(B, K, C, C)
+
+        for _ in range(int(rounds)):
+            G = _radial_filter(Rt, (2 * H, 2 * W), half=True).to(torch.complex128) @ Ff
+            Sf = G @ G.conj().transpose(-1, -2)  # (B, 2H, W + 1, C, C): the model's cross-spectra
+            cov = torch.fft.irfft2(Sf.permute(0, 3, 4, 1, 2), s=(2 * H, 2 * W))  # c_ij(Δ), (B, C, C, 2H, 2W)
+            Kc = moisan_crop_density(cov, H, W)[..., : W // 2 + 1].permute(0, 3, 4, 1, 2)
+            Sk, Kk = ring_real(Sf[:, ::2, ::2]), ring_real(Kc)  # the crop's own frequencies
+            Ta = Sk + T0 - Kk
+            Ta = 0.5 * (Ta + Ta.transpose(-1, -2))
+            Kh, Ki = _sym_sqrt(Kk, both=True)
+            X = Ki @ _sym_sqrt(Kh @ T0 @ Kh) @ Ki
+            Tm = X @ Sk @ X
+            pd = torch.linalg.eigvalsh(Ta)[..., 0] > 1e-3 * torch.linalg.eigvalsh(Tm)[..., -1]
+            T = torch.where((pd & valid[None])[..., None, None], Ta, torch.where(valid[None, :, None, None], Tm, T0))
+            Rt = fixed_point(Rt, T)
     if not bool(valid.all()):  # rings with no frequency (small images): the nearest fitted node's
         k = torch.arange(K, device=Rt.device)
         vk = k[valid]
