@@ -17,12 +17,17 @@ and synthesized at the exemplar's size with 4 seeds. Per case it measures:
   low frequencies spread by 5-10 %, and the shared draws move all textures together);
 - **spec** [dB], **W1** [Lab], **ΔE**: :mod:`torchbtf.metrics` distances to the exemplar,
   mean over the seeds;
-- **spec°** [dB]: the same spectrum distance with each image's border treated as it needs: the
+- **spec⊂** [dB]: the same distance for the central exemplar-sized crop of a synthesis 4× the
+  exemplar's size: a crop of the synthesized material measured as the exemplar (a crop of the
+  photographed one) is, the like-for-like comparison;
+- **spec°** [dB]: the spectrum distance with each image's border treated differently: the
   Moisan periodic component for a crop (the exemplar, the floor's crop, a CAR recursion), none
-  for a torus synthesis (SAR, ms3, GMRF, the CAR's spectral draw, the references), which has
-  no border: Moisan's decomposition of a seamless tile still removes a "smooth part" driven by
-  its first/last row and column differences, a cross of spurious power that on a blurred
-  image's spectrum (55 dB down at Nyquist) lifts the high rings by 2-3 dB;
+  for a torus synthesis (SAR, ms3, GMRF, the CAR's spectral draw, the references). It compares
+  a torus synthesis' raw periodogram with the exemplar's Moisan spectrum, which is not the
+  material's density but its image under the Moisan operator
+  (:func:`torchbtf.models.spectral.moisan_crop_density`: on a blurred crop the border jumps'
+  leakage lifts the highest rings by 2-4 dB); the models that fit that operator (the SAR's and
+  GMRF's grey band fits) score worse here by design;
 - **bytes**: the model as stored: float32 parameter tensors plus the JSON of its supports;
 - **fit** [ms]: median of 3 fits, one thread.
 
@@ -200,6 +205,9 @@ def evaluate(name: str, deg: str, models: list[str], seeds: int) -> dict:
         many, ys = ys, ys[:seeds]
         ms = [_metrics(y, x) for y in ys]
         r = {k: statistics.fmean(m[k] for m in ms) for k in ms[0]}
+        h, w = x.shape[-2:]
+        big = [model.sample(p, (4 * h, 4 * w), torch.Generator().manual_seed(s)) for s in range(seeds)]
+        r["spec_crop"] = statistics.fmean(_metrics(y[..., h:2 * h, w:2 * w], x)["spectrum_db"] for y in big)
         per = model.periodic(p)
         r["spec_own"] = statistics.fmean(_spec_own(y, px, per) for y in ys)
         ratio = (torch.stack([_stds(y) for y in ys]).mean(0) / sx).tolist()
@@ -238,7 +246,7 @@ def summarise(results: list[dict], models: list[str], degs: list[str]) -> tuple[
             v = [r[ref] for r in rs]
             std = "" if ref == "floor" else f"{min(min(r[ref]['std_ratio']) for r in rs):.2f}–" \
                 f"{max(max(r[ref]['std_ratio']) for r in rs):.2f}"
-            rows.append([deg, ref, std, "", "", f"{statistics.median(m['spectrum_db'] for m in v):.2f}",
+            rows.append([deg, ref, std, "", "", f"{statistics.median(m['spectrum_db'] for m in v):.2f}", "",
                          f"{statistics.median(m['spec_own'] for m in v):.2f}",
                          f"{statistics.median(m['histogram_w1'] for m in v):.2f}",
                          f"{statistics.median(m['delta_e'] for m in v):.2f}", "", ""])
@@ -246,7 +254,7 @@ def summarise(results: list[dict], models: list[str], degs: list[str]) -> tuple[
             ok = [r[m] for r in rs if "error" not in r[m]]
             fails = len(rs) - len(ok)
             if not ok:
-                rows.append([deg, m, "", f"{fails} errors", "", "", "", "", "", "", ""])
+                rows.append([deg, m, "", f"{fails} errors", "", "", "", "", "", "", "", ""])
                 continue
             allr = [v for o in ok for v in o["std_ratio"]]
             out = sum(any(not LOW <= v <= HIGH for v in o["std_ratio"]) for o in ok) + fails
@@ -255,28 +263,31 @@ def summarise(results: list[dict], models: list[str], degs: list[str]) -> tuple[
             rows.append([deg, m, f"{min(allr):.2f}–{max(allr):.2f}", f"{out}/{len(rs)}",
                          f"{out32}/{len(rs)} ({min(r32):.2f}–{max(r32):.2f})",
                          f"{statistics.median(o['spectrum_db'] for o in ok):.2f}",
+                         f"{statistics.median(o['spec_crop'] for o in ok):.2f}",
                          f"{statistics.median(o['spec_own'] for o in ok):.2f}",
                          f"{statistics.median(o['histogram_w1'] for o in ok):.2f}",
                          f"{statistics.median(o['delta_e'] for o in ok):.2f}",
                          f"{statistics.median(o['bytes'] for o in ok):.0f} / {max(o['bytes'] for o in ok)}",
                          f"{statistics.median(o['fit_ms'] for o in ok):.1f}"])
     summary = table(rows, ["version", "model", "std ratio range", "cases outside 0.9–1.1",
-                           f"outside, {STD_SEEDS} seeds (range)", "median spec [dB]", "median spec° [dB]",
+                           f"outside, {STD_SEEDS} seeds (range)", "median spec [dB]", "median spec⊂ [dB]",
+                           "median spec° [dB]",
                            "median W1", "median ΔE", "bytes med / max", "fit [ms]"])
     rows = []
     for r in results:
         for m in models:
             o = r[m]
             if "error" in o:
-                rows.append([r["texture"], r["degradation"], m, o["error"], "", "", "", "", "", "", "", "", ""])
+                rows.append([r["texture"], r["degradation"], m, o["error"], "", "", "", "", "", "", "", "", "", ""])
                 continue
             rows.append([r["texture"], r["degradation"], m, f"{worst(o['std_ratio']):.3f}",
                          f"{worst(o['std_ratio32']):.3f}",
-                         f"{o['spectrum_db']:.2f}", f"{o['spec_own']:.2f}", f"{o['histogram_w1']:.2f}",
+                         f"{o['spectrum_db']:.2f}", f"{o['spec_crop']:.2f}", f"{o['spec_own']:.2f}",
+                         f"{o['histogram_w1']:.2f}",
                          f"{o['delta_e']:.2f}", f"{r['floor']['spectrum_db']:.2f}", f"{r['gauss']['spectrum_db']:.2f}",
                          f"{r['gdraw']['spectrum_db']:.2f}", o["bytes"]])
     cases = table(rows, ["texture", "version", "model", "worst std ratio", f"worst, {STD_SEEDS} seeds", "spec [dB]",
-                         "spec° [dB]", "W1", "ΔE", "floor spec", "gauss spec", "gdraw spec", "bytes"])
+                         "spec⊂ [dB]", "spec° [dB]", "W1", "ΔE", "floor spec", "gauss spec", "gdraw spec", "bytes"])
     return summary, cases
 
 
@@ -333,7 +344,8 @@ def _before() -> list[str]:
 
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
-NOTES = (("Third round: the SAR's colour matrix band factor", DOCS / "real_textures_colour_band.md"),
+NOTES = (("Fourth round: the crop's Moisan spectrum as the band fits' target", DOCS / "real_textures_moisan.md"),
+         ("Third round: the SAR's colour matrix band factor", DOCS / "real_textures_colour_band.md"),
          ("Second round: CAR, GMRF, ms3, the references", DOCS / "real_textures_round2.md"),
          ("Band-limit factor (SAR)", DOCS / "real_textures_band_limit.md"))
 
@@ -380,8 +392,9 @@ def main(argv=None) -> None:
          f"run took {wall:.0f} s (timings under the load of other processes: compare ratios)."), "",
         ("std ratio: per plane synthesis / exemplar std, mean of the seeds (range over all planes and "
          f"textures; a case is outside when any plane is), also over {STD_SEEDS} seeds. spec/W1/ΔE: medians "
-         "over textures of the mean over seeds; spec°: the spectrum distance with a torus synthesis' "
-         "spectrum taken as it is (no Moisan window: it has no border; module docstring). floor: a disjoint "
+         "over textures of the mean over seeds; spec⊂: spec of the central crop of a 4x larger synthesis (a "
+         "crop measured as the exemplar is); spec°: a torus synthesis' raw periodogram against the exemplar's "
+         "Moisan spectrum (module docstring). floor: a disjoint "
          "crop of the same material; gauss: random-phase synthesis from the exemplar's periodogram (the "
          "Gaussian limit); gdraw: a Gaussian draw with that periodogram as density (the per-draw ceiling "
          "of a stationary Gaussian model)."), "",

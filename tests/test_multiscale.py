@@ -136,8 +136,8 @@ def test_crossover_zero_is_the_single_level_model():
     x = _gaussian_field(64, 1, channels=3)
     sup = Support.nearest(10, planes=3)
     p = MultiscaleModel(levels=3, support=sup, stabilize=True, crossover=0.0, calibrate=False).fit(x)
-    single = MultiscaleModel(levels=1, support=sup, stabilize=True, mode="independent",
-                             band_form="gains").fit(x).levels[0]  # (the coherent levels' band factor)
+    single = MultiscaleModel(levels=1, support=sup, stabilize=True, mode="independent", band_form="gains",
+                             band_moisan=False).fit(x).levels[0]  # (the coherent levels' band factor)
     assert torch.allclose(p.levels[0].coef, single.coef)
     S = coherent_spectral_density(p.levels, (48, 40), p.crossover)
     ref = single.spectral_density((48, 40))

@@ -572,6 +572,10 @@ class MultiscaleModel:
         self.calibrate = bool(calibrate)
         if factor == "sar" and (mode == "coherent" or levels > 1):  # (4 kB: the comment after CROSSOVERS)
             options = {"band_form": "gains", **options}
+        if factor == "sar" and mode == "coherent":
+            # The levels' gains fitted to their crops' Moisan spectra made ms3 worse: median spec
+            # 1.21 / 1.24 / 2.40 / 1.56 → 1.25 / 1.36 / 2.64 / 1.59 dB (benchmarks/real_textures.py).
+            options = {"band_moisan": False, **options}
         self.models: list[FactorModel] = [factor_model(factor, synthesizer_options, **options) for _ in range(levels)]
         self.cache_size = int((synthesizer_options or {}).get("cache_size", 8))
         self._cache: OrderedDict = OrderedDict()

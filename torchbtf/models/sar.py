@@ -1813,6 +1813,12 @@ class SAREstimator(nn.Module):
         Share of the crop's smooth-part variance (Moisan: what its periodic component lacks) that
         the band fit puts into the lowest ring; the calibration spreads the rest over every ring.
         Default ``BAND_SMOOTH_SHARE`` (0.5).
+    band_moisan : bool
+        For the per-component gains of a crop within the band grid: fit them so that the model's
+        crops, not its density, have the crop's Moisan ring powers
+        (:func:`~torchbtf.models.spectral.moisan_crop_density`, ``MOISAN_ROUNDS`` rounds; a
+        blurred crop's Moisan spectrum is 2-4 dB above the material's at the highest rings).
+        Default True; the coherent multiscale levels set it False (measured worse there).
     tol : float
         Validity tolerance on ``min_t |det Λ_t|``.
     max_iter : int
@@ -1837,7 +1843,7 @@ class SAREstimator(nn.Module):
                  correlation: str = "auto", max_variance_ratio: float = math.inf,
                  periodize: bool = True, calibrate: bool = True, noise_floor: float = 0.0,
                  support_bytes: int | None = DEFAULT_SUPPORT_BYTES, band_limit: bool = True,
-                 band_form: str = "matrix", band_smooth_share: float | None = None):
+                 band_form: str = "matrix", band_smooth_share: float | None = None, band_moisan: bool = True):
         super().__init__()
         if method not in ("ls", "ml"):
             raise ValueError(f"method must be 'ls' or 'ml', got {method!r}")
@@ -1862,6 +1868,7 @@ class SAREstimator(nn.Module):
         if band_smooth_share is not None and not 0 <= float(band_smooth_share) <= 1:
             raise ValueError(f"band_smooth_share must be in [0, 1], got {band_smooth_share!r}")
         self.band_smooth_share = BAND_SMOOTH_SHARE if band_smooth_share is None else float(band_smooth_share)
+        self.band_moisan = bool(band_moisan)
 
     def _support_for(self, C: int, x: torch.Tensor | None = None) -> Support:
         if self.support is None and x is not None and self.support_bytes:
@@ -1999,7 +2006,7 @@ class SAREstimator(nn.Module):
                 sigma2 = s2
                 g = fit_radial_gain(band_model(sigma2), bgrid, target=tg, start=g.reshape(B * C, -1)
                                     ).reshape(B, C, -1)
-            if bgrid == tuple(z.shape[-2:]) and MOISAN_ROUNDS:
+            if getattr(self, "band_moisan", True) and bgrid == tuple(z.shape[-2:]) and MOISAN_ROUNDS:
                 g = moisan_rounds(coef, sigma2, g, band_model, tg, rot is None)
             return g, _inverse_power(coef, support, grid, radial=g, radial_basis=rbasis,
                                      rotated=rot if grid == bgrid else None)
