@@ -8,6 +8,7 @@ and GMRF.
 """
 from __future__ import annotations
 
+import functools
 import math
 
 import torch
@@ -99,15 +100,23 @@ def _smooth_spectrum(u: torch.Tensor) -> torch.Tensor:
     # v[:, -1] = -b), so its DFT is two outer products of 1-D DFTs: no 2-D forward FFT.
     a = torch.fft.rfft(u[..., -1, :] - u[..., 0, :])  # (..., w // 2 + 1)
     b = torch.fft.fft(u[..., :, -1] - u[..., :, 0])  # (..., h)
-    q = 2 * math.pi * torch.arange(h, dtype=u.dtype, device=u.device) / h
-    r = 2 * math.pi * torch.arange(w // 2 + 1, dtype=u.dtype, device=u.device) / w
-    v_hat = (a.unsqueeze(-2) * (1 - torch.exp(1j * q)).unsqueeze(-1)
-             + b.unsqueeze(-1) * (1 - torch.exp(1j * r)).unsqueeze(-2))
-    denom = 2 * torch.cos(q)[:, None] + 2 * torch.cos(r)[None, :] - 4
-    denom[0, 0] = 1.0  # the DC of the smooth part is free: 0
-    s_hat = v_hat / denom
-    s_hat[..., 0, 0] = 0
+    p1, p2 = _smooth_kernels(h, w, u.dtype, str(u.device))
+    s_hat = a.unsqueeze(-2) * p1
+    s_hat += b.unsqueeze(-1) * p2
     return s_hat
+
+
+@functools.lru_cache(maxsize=16)
+def _smooth_kernels(h: int, w: int, dtype: torch.dtype, device: str) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(1 − e^{iθ}) / D`` and ``(1 − e^{iφ}) / D`` on the rfft half grid (``D`` the Laplacian's
+    symbol; 0 at DC, whose smooth part is free): the smooth part's spectrum is ``a·p1 + b·p2``."""
+    q = 2 * math.pi * torch.arange(h, dtype=dtype, device=device) / h
+    r = 2 * math.pi * torch.arange(w // 2 + 1, dtype=dtype, device=device) / w
+    denom = 2 * torch.cos(q)[:, None] + 2 * torch.cos(r)[None, :] - 4
+    denom[0, 0] = 1.0
+    inv = 1 / denom
+    inv[0, 0] = 0.0
+    return (1 - torch.exp(1j * q))[:, None] * inv, (1 - torch.exp(1j * r))[None, :] * inv
 
 
 def moisan_crop_density(c: torch.Tensor, H: int, W: int) -> torch.Tensor:
@@ -230,6 +239,23 @@ def _sym_sqrt(A: torch.Tensor, inverse: bool = False, both: bool = False):
     return (V * (e.rsqrt() if inverse else e.sqrt())[..., None, :]) @ Vt * tr.rsqrt().pow(1 if inverse else -1)
 
 
+@functools.lru_cache(maxsize=16)
+def _ring_layout(H: int, W: int, device: str):
+    """The band fit's rings on the rfft half grid of ``(H, W)`` (cached): each frequency's ring
+    and twin weight (0 at DC), the frequencies in ring order, the rings' cumulative counts and
+    the square roots of the weights in that order."""
+    from .sar import RADIAL_NODES, _ring_index
+
+    f1 = torch.fft.fftfreq(H, dtype=torch.float64, device=device)
+    f2 = torch.fft.rfftfreq(W, dtype=torch.float64, device=device)
+    idx, wt = _ring_index(torch.sqrt(f1[:, None] ** 2 + f2[None, :] ** 2), W)
+    idx, wt = idx.flatten(), wt.flatten() * (idx.flatten() >= 0)
+    keep = (idx >= 0).nonzero().flatten()
+    order = keep[torch.sort(idx[keep], stable=True).indices]
+    counts = torch.bincount(idx[keep], minlength=len(RADIAL_NODES)).cumsum(0).tolist()
+    return idx, wt, order, counts, wt[order].sqrt()
+
+
 def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodic: torch.Tensor | None = None,
                     smooth_share: float | torch.Tensor | None = None, fine: torch.Tensor | None = None,
                     rounds: int = MOISAN_ROUNDS) -> torch.Tensor:
@@ -265,25 +291,29 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
         BAND_SMOOTH_SHARE,
         RADIAL_NODES,
         _radial_fit_setup,
-        _ring_index,
     )
 
     B, C, H, W = raw.shape
     K = len(RADIAL_NODES)
     raw = raw.to(torch.float64)
-    z = periodic_component(raw) if periodic is None else periodic.to(torch.float64)
-    z = z - z.mean((-2, -1), keepdim=True)
-    # Ring means of the real cross-periodogram, entries (i, j) as rows: one index_add over the grid.
-    Zr = torch.view_as_real(torch.fft.rfft2(z))  # (B, C, H, Wr, 2)
-    P = torch.einsum("bihwr,bjhwr->bijhw", Zr, Zr).reshape(B * C * C, -1) / (H * W)
-    f1 = torch.fft.fftfreq(H, dtype=torch.float64, device=raw.device)
-    f2 = torch.fft.rfftfreq(W, dtype=torch.float64, device=raw.device)
-    idx, wt = _ring_index(torch.sqrt(f1[:, None] ** 2 + f2[None, :] ** 2), W)
-    idx, wt = idx.flatten(), wt.flatten() * (idx.flatten() >= 0)
+    if periodic is None:  # the periodic component's spectrum directly (no inverse FFT)
+        Z = periodic_spectrum(raw)
+    else:
+        Z = torch.fft.rfft2(periodic.to(torch.float64))
+    Z[..., 0, 0] = 0  # zero mean
+    # Ring sums of the real cross-periodogram Re(Z_i Z_j*) (twins counted twice): per ring the
+    # Gram matrix of the planes' real and imaginary parts over its frequencies, one bmm each
+    # (the frequencies gathered ring by ring once): one pass over the spectrum.
+    idx, wt, order, counts, sw = _ring_layout(H, W, str(raw.device))
+    X = torch.view_as_real(Z).reshape(B, C, -1, 2)[:, :, order] * sw[:, None]  # (B, C, n, 2)
+    sums = []  # (B, C, C) per ring
+    for a, b in zip([0, *counts[:-1]], counts):
+        x = X[:, :, a:b].reshape(B, C, -1)
+        sums.append(x @ x.transpose(1, 2))
     tw = torch.zeros(K, dtype=torch.float64, device=raw.device).index_add_(0, idx.clamp_min(0), wt)
-    T = P.new_zeros(B * C * C, K).index_add_(1, idx.clamp_min(0), P * wt) / tw.clamp_min(1e-300)
-    T = T.reshape(B, C, C, K).permute(0, 3, 1, 2).contiguous()  # (B, K, C, C)
-    smooth = (torch.einsum("bihw,bjhw->bij", raw, raw) - torch.einsum("bihw,bjhw->bij", z, z)) / (H * W)
+    T = torch.stack(sums, 1) / (H * W) / tw.clamp_min(1e-300)[:, None, None]  # (B, K, C, C)
+    # The crop's smooth part: the planes' covariance minus their periodic components' (Parseval).
+    smooth = (torch.einsum("bihw,bjhw->bij", raw, raw) - torch.stack(sums, 0).sum(0) / (H * W)) / (H * W)
     share = torch.as_tensor(BAND_SMOOTH_SHARE if smooth_share is None else smooth_share, dtype=torch.float64,
                             device=raw.device).expand(B)
     T[:, 0] += share[:, None, None] * smooth * (H * W) / tw[0].clamp_min(1e-300)
