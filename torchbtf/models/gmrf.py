@@ -431,9 +431,11 @@ class GMRFEstimator(nn.Module):
     def forward(self, x: torch.Tensor) -> GMRFParams:
         support = self._support_for(x.shape[-3] if x.dim() >= 3 else 0, x if isinstance(x, torch.Tensor) and x.dim() == 4 else None)
         x = check_images(x, min_size=2 * support.radius + 2)
+        dt = x.dtype
+        x = x.to(torch.float64)  # once: every step below works in float64
         mean, basis = kl_basis(x)
         G, offs, n = _gram(x, support, mean, basis)
-        _check_texture(G, n, mean, basis, x.dtype)
+        _check_texture(G, n, mean, basis, dt)
         fit = _fit_from_gram(G, offs, n, support)
         coef, sigma2 = fit["coef"], fit["sigma2"]
         if (sigma2 <= 0).any():
@@ -464,9 +466,7 @@ class GMRFEstimator(nn.Module):
             if radial is None:
                 sigma2 = calibrate_sigma2(coef, support, grid, _kl_variances(x, mean, basis), sigma2)
             else:  # the factor correlates the KL planes: the colour planes' variances, folded into it
-                radial = _colour_scale(radial, coef, sigma2, support, basis, grid,
-                                       x.to(torch.float64).var((-2, -1), correction=0))
-        dt = x.dtype
+                radial = _colour_scale(radial, coef, sigma2, support, basis, grid, x.var((-2, -1), correction=0))
         return GMRFParams(coef=coef.to(dt), sigma2=sigma2.to(dt), mean=mean.to(dt), support=support,
                           basis=basis.to(dt), shrink=shrink.to(dt), spectral=self.spectral,
                           radial=None if radial is None else radial.to(dt))
