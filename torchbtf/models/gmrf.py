@@ -434,7 +434,8 @@ class GMRFEstimator(nn.Module):
         dt = x.dtype
         x = x.to(torch.float64)  # once: every step below works in float64
         mean, basis = kl_basis(x)
-        G, offs, n = _gram(x, support, mean, basis)
+        planes = kl_forward(x, mean, basis)  # the KL planes, once (the Gram and the band fit)
+        G, offs, n = _gram(planes, support)
         _check_texture(G, n, mean, basis, dt)
         fit = _fit_from_gram(G, offs, n, support)
         coef, sigma2 = fit["coef"], fit["sigma2"]
@@ -460,7 +461,7 @@ class GMRFEstimator(nn.Module):
             sigma2 = _residual_variance(coef, support, G, offs, fit["n"])
         radial = None
         if getattr(self, "band_limit", False) and min(x.shape[-2:]) >= 16:
-            radial = _fit_band(x, mean, basis, coef, sigma2, support)
+            radial = _fit_band(x, mean, basis, coef, sigma2, support, planes)
         if self.calibrate:
             grid = (min(x.shape[-2], CHECK_GRID[0]), min(x.shape[-1], CHECK_GRID[1]))
             if radial is None:
@@ -476,12 +477,14 @@ class GMRFEstimator(nn.Module):
 
 
 def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor, coef: torch.Tensor,
-              sigma2: torch.Tensor, support: Support) -> torch.Tensor:
-    """The colour band-limit factor ``(B, K, C, C)`` of the KL planes (``GMRFEstimator(band_limit)``)."""
+              sigma2: torch.Tensor, support: Support, planes: torch.Tensor | None = None) -> torch.Tensor:
+    """The colour band-limit factor ``(B, K, C, C)`` of the KL planes (``GMRFEstimator(band_limit)``);
+    ``planes``: those planes if already formed."""
     from .sar import BAND_GRID
 
     H, W = x.shape[-2:]
-    raw = kl_forward(x.to(torch.float64), mean.to(torch.float64), basis.to(torch.float64))
+    raw = (kl_forward(x.to(torch.float64), mean.to(torch.float64), basis.to(torch.float64)) if planes is None
+           else planes.to(torch.float64))
     bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
     def filt(size):
         den = gmrf_denominator(coef, support, size)
