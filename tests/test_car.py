@@ -1,4 +1,5 @@
 """3D CAR: estimator, wavefront recursion, synthesizer, stability."""
+import dataclasses
 import math
 
 import numpy as np
@@ -336,6 +337,23 @@ def test_spectral_method_has_the_model_covariance():
         car_synthesize(p, (8, 8), method="fft")
     with pytest.raises(ValueError, match="method"):
         CARSynthesizer(method="fft")
+
+
+def test_synthesizer_caches_the_spectral_filter_and_draws_the_same_fields():
+    # The synthesizer's cached filter: the functional core's field, bit for bit, and the cache
+    # is keyed by the parameter values (an edited copy gets its own filter) and bounded.
+    p = _known_params(B=2)
+    syn = CARSynthesizer(method="spectral", cache_size=2)
+    for size in ((32, 24), (32, 24), (17, 20)):
+        a = syn(p, size, generator=_gen(3))
+        assert torch.equal(a, car_synthesize(p, size, generator=_gen(3), method="spectral"))
+    assert len(syn._cache) == 2
+    q = dataclasses.replace(p, noise_cov=2 * p.noise_cov)
+    b = syn(q, (32, 24), generator=_gen(3))
+    assert torch.equal(b, car_synthesize(q, (32, 24), generator=_gen(3), method="spectral"))
+    assert not torch.equal(b, syn(p, (32, 24), generator=_gen(3))) and len(syn._cache) == 2
+    syn.clear_cache()
+    assert not syn._cache
 
 
 def test_band_limit_factor():
