@@ -198,15 +198,22 @@ def _det_inv(m: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         adj = torch.stack([torch.stack([e, -b], -1), torch.stack([-c, a], -1)], -2)
         return det, adj / det[..., None, None]
     if d == 3:
+        # On contiguous planes (one copy in, one out): elementwise products of strided 3×3
+        # entries cost 2.5x more (measured at 512²).
+        P = m.movedim(-1, 0).movedim(-1, 0).contiguous()  # P[j, i] = m[..., i, j]
+
         def c(i, j):  # cofactor (i, j)
             r = [k for k in range(3) if k != i]
             q = [k for k in range(3) if k != j]
-            v = m[..., r[0], q[0]] * m[..., r[1], q[1]] - m[..., r[0], q[1]] * m[..., r[1], q[0]]
+            v = P[q[0], r[0]] * P[q[1], r[1]] - P[q[1], r[0]] * P[q[0], r[1]]
             return v if (i + j) % 2 == 0 else -v
         cof = [[c(i, j) for j in range(3)] for i in range(3)]
-        det = m[..., 0, 0] * cof[0][0] + m[..., 0, 1] * cof[0][1] + m[..., 0, 2] * cof[0][2]
-        adj = torch.stack([torch.stack([cof[j][i] for j in range(3)], -1) for i in range(3)], -2)
-        return det, adj / det[..., None, None]
+        det = P[0, 0] * cof[0][0] + P[1, 0] * cof[0][1] + P[2, 0] * cof[0][2]
+        out = P.new_empty(P.shape)  # out[j, i] = inv[..., i, j] = cof[j][i] / det
+        for i in range(3):
+            for j in range(3):
+                torch.div(cof[j][i], det, out=out[j, i])
+        return det, out.movedim(0, -1).movedim(0, -1).contiguous()
     return torch.linalg.det(m), torch.linalg.inv(m)
 
 
