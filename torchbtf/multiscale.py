@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections import OrderedDict
 from typing import Any
 
 import torch
@@ -42,6 +41,7 @@ import torch
 from .models.base import (
     FactorModel,
     FactorParams,
+    FilterCache,
     check_size,
     factor_model,
     params_from_state,
@@ -578,7 +578,7 @@ class MultiscaleModel:
             options = {"band_moisan": False, **options}
         self.models: list[FactorModel] = [factor_model(factor, synthesizer_options, **options) for _ in range(levels)]
         self.cache_size = int((synthesizer_options or {}).get("cache_size", 8))
-        self._cache: OrderedDict = OrderedDict()
+        self._cache = FilterCache()
 
     def fit(self, x: torch.Tensor) -> MultiscaleParams:
         if self.mode == "independent":
@@ -613,16 +613,9 @@ class MultiscaleModel:
                None if g is None else g.cpu().numpy().tobytes(),
                None if params.scale is None else params.scale.cpu().numpy().tobytes(), skip_levels, dtype,
                str(levels[0].device))
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
-        F = coherent_filter(levels, size, params.crossover, dtype, self.models[skip_levels].synthesizer.tol,
-                            params.gains, 2 ** skip_levels, params.scale)
-        if self.cache_size > 0:
-            self._cache[key] = F
-            while len(self._cache) > self.cache_size:
-                self._cache.popitem(last=False)
-        return F
+        return self._cache.fetch(key, lambda: coherent_filter(
+            levels, size, params.crossover, dtype, self.models[skip_levels].synthesizer.tol, params.gains,
+            2 ** skip_levels, params.scale), self.cache_size)
 
     def sample_bands(self, params: MultiscaleParams, size, generator: torch.Generator | None = None,
                      skip_levels: int = 0) -> list[torch.Tensor]:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections import OrderedDict
 from collections.abc import Callable
 from typing import Any, ClassVar
 
@@ -25,6 +26,7 @@ __all__ = [
     "ConvergenceWarning",
     "FactorModel",
     "FactorParams",
+    "FilterCache",
     "UnstableModelError",
     "available_models",
     "check_images",
@@ -270,3 +272,28 @@ def shrink_to_valid(measure: Callable[[float], torch.Tensor], tol: float, steps:
         else:
             hi = mid
     return lo
+
+
+class FilterCache(OrderedDict):
+    """The synthesizers' least-recently-used cache of spectral filters.
+
+    ``fetch(key, build, size)`` returns the value under ``key`` (marking it the newest) or
+    ``build()``'s, stored when ``size > 0`` with the oldest entries dropped beyond ``size``.
+
+    Examples
+    --------
+    >>> c = FilterCache()
+    >>> [c.fetch(k, lambda k=k: k * 10, 2) for k in (1, 2, 1, 3)], list(c)
+    ([10, 20, 10, 30], [1, 3])
+    """
+
+    def fetch(self, key, build: Callable[[], Any], size: int):
+        if key in self:
+            self.move_to_end(key)
+            return self[key]
+        value = build()
+        if size > 0:
+            self[key] = value
+            while len(self) > size:
+                self.popitem(last=False)
+        return value

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections import OrderedDict
 from typing import Any, ClassVar
 
 import torch
@@ -25,6 +24,7 @@ from torch import nn
 from ..support import Support, is_causal, select_support
 from .base import (
     FactorParams,
+    FilterCache,
     UnstableModelError,
     check_images,
     check_size,
@@ -1044,21 +1044,13 @@ class CARSynthesizer(nn.Module):
             raise ValueError(f"method must be one of {SYNTHESIS_METHODS}, got {method!r}")
         self.margin, self.tol, self.guard, self.method = margin, float(tol), float(guard), method
         self.cache_size = int(cache_size)
-        self._cache: OrderedDict = OrderedDict()  # the spectral draws' filters, LRU
+        self._cache = FilterCache()  # the spectral draws' filters
 
     def _spectral_filter(self, params: CARParams, size) -> torch.Tensor:
         key = tuple(None if t is None else t.detach().cpu().numpy().tobytes()
                     for t in (params.coef, params.noise_cov, params.radial)) + (
             params.support, tuple(size), params.dtype, str(params.device))
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
-        F = car_spectral_filter(params, tuple(size))
-        if self.cache_size > 0:
-            self._cache[key] = F
-            while len(self._cache) > self.cache_size:
-                self._cache.popitem(last=False)
-        return F
+        return self._cache.fetch(key, lambda: car_spectral_filter(params, tuple(size)), self.cache_size)
 
     def clear_cache(self) -> None:
         self._cache.clear()

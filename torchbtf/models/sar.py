@@ -27,7 +27,6 @@ import functools
 import math
 import warnings
 import weakref
-from collections import OrderedDict
 from typing import Any, ClassVar, NamedTuple
 
 import torch
@@ -37,6 +36,7 @@ from ..support import Support, select_support
 from .base import (
     ConvergenceWarning,
     FactorParams,
+    FilterCache,
     UnstableModelError,
     check_images,
     check_size,
@@ -2343,7 +2343,7 @@ class SARSynthesizer(nn.Module):
         self.tol = float(tol)
         self.zero_mean = bool(zero_mean)
         self.cache_size = int(cache_size)
-        self._cache: OrderedDict = OrderedDict()
+        self._cache = FilterCache()
         # id(params) -> (weakref to params, tensor versions, content key): a repeated query
         # with the same params object skips hashing the parameter values (a stream's per-sample
         # path); in-place edits of the tensors bump their versions and miss this shortcut.
@@ -2380,18 +2380,9 @@ class SARSynthesizer(nn.Module):
         """``(filter, its draw factor or None)``, cached together."""
         dtype = _complex_of(params.coef.dtype)
         key = self._content_key(params, size, dtype)
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
         if self.draw == "cholesky":
-            entry = sar_filter(params, size, dtype, self.tol, factor=True)
-        else:
-            entry = (sar_filter(params, size, dtype, self.tol), None)
-        if self.cache_size > 0:
-            self._cache[key] = entry
-            while len(self._cache) > self.cache_size:
-                self._cache.popitem(last=False)
-        return entry
+            return self._cache.fetch(key, lambda: sar_filter(params, size, dtype, self.tol, factor=True), self.cache_size)
+        return self._cache.fetch(key, lambda: (sar_filter(params, size, dtype, self.tol), None), self.cache_size)
 
     def clear_cache(self) -> None:
         self._cache.clear()
