@@ -261,7 +261,7 @@ def _weights(n_levels: int, size: tuple[int, int], crossover: torch.Tensor, grid
 
 
 def coherent_spectral_density(levels, size, crossover, gains: torch.Tensor | None = None, dilation: int = 1,
-                              diagonal: bool = False) -> torch.Tensor:
+                              diagonal: bool = False, densities: list[torch.Tensor] | None = None) -> torch.Tensor:
     """The blended spectral density of Gaussian-level SAR params (finest first) at ``size``.
 
     ``Σ_k ρ_k(ω) d_k² S_k(d_k ω) / |T_k(ω)|²`` with ``d_k = 2^k`` and the partition of unity
@@ -274,23 +274,28 @@ def coherent_spectral_density(levels, size, crossover, gains: torch.Tensor | Non
     Shape:
         ``crossover (B,)`` (or a float); returns ``(B, C, C, H, W // 2 + 1)`` complex128 (with
         ``diagonal``: only the real diagonal ``(B, C, H, W // 2 + 1)``, a quarter of the work).
+        ``densities``: the levels' :func:`_level_densities` at ``size`` (in that form) if
+        already computed; they are not modified.
     """
     h, w = check_size(size)
     B = levels[0].batch_size
     c = torch.as_tensor(crossover, dtype=torch.float64, device=levels[0].coef.device).expand(B)
     grid = _grid((h, w), c.device)
-    S = _blend(levels, (h, w), c, grid, diagonal)
+    S = _blend(levels, (h, w), c, grid, diagonal, densities)
     if gains is not None:
         g = octave_gain(gains.to(S.device), _radial_frequency((h, w), grid) / dilation)
         S = S * (g[:, None] if diagonal else g[:, None, None])
     return S
 
 
-def _blend(levels, size, crossover: torch.Tensor, grid, diagonal: bool = False) -> torch.Tensor:
+def _blend(levels, size, crossover: torch.Tensor, grid, diagonal: bool = False,
+           densities: list[torch.Tensor] | None = None) -> torch.Tensor:
     S = None
-    for rho, Sk in zip(_weights(len(levels), size, crossover, grid),
-                       _level_densities(levels, size, grid, diagonal=diagonal)):
-        Sk.mul_(rho[:, None] if diagonal else rho[:, None, None])  # in place: B·C²·H·Wr complex values
+    fresh = densities is None
+    dens = _level_densities(levels, size, grid, diagonal=diagonal) if fresh else densities
+    for rho, Sk in zip(_weights(len(levels), size, crossover, grid), dens):
+        r = rho[:, None] if diagonal else rho[:, None, None]
+        Sk = Sk.mul_(r) if fresh else Sk * r  # in place on fresh ones: B·C²·H·Wr complex values
         S = Sk if S is None else S.add_(Sk)
     return S
 
@@ -333,8 +338,8 @@ def _gain_interp(f: torch.Tensor, J: int) -> torch.Tensor:
     return A.index_put_((hi, col), t, accumulate=True)
 
 
-def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = True
-              ) -> tuple[torch.Tensor, torch.Tensor | None]:
+def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = True,
+              densities: list[torch.Tensor] | None = None) -> tuple[torch.Tensor, torch.Tensor | None]:
     """Per image: the crossover (and, with ``calibrate``, the per-octave gains) that fit ``x``.
 
     ``calibrate``: per octave ``(2^-j-1, 2^-j]`` a gain [dB] makes the blended density's power in
@@ -344,6 +349,9 @@ def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = 
     rings of :func:`torchbtf.metrics.power_spectrum_distance`. ``x``'s periodic component
     (Moisan) is used, so the borders of a crop add no spurious cross. Candidate 0 is the finest
     level alone.
+
+    ``densities``: the levels' :func:`_level_densities` diagonals at ``x``'s size, if already
+    computed (their plane sums are the traces used here).
 
     Shape:
         ``x (B, C, H, W)`` (the training image) → crossover ``(B,)``, gains ``(B, J)`` or None.
@@ -383,7 +391,9 @@ def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = 
 
     P = by_radius(P)
     target, target_oct = db(radial(P, rings)), radial(P, octaves)
-    dens = [by_radius(d) for d in _level_densities(levels, (H, W), grid, trace=True)]
+    traces = (_level_densities(levels, (H, W), grid, trace=True) if densities is None
+              else [d.sum(1) for d in densities])
+    dens = [by_radius(d) for d in traces]
     best = torch.full((B,), math.inf, dtype=torch.float64, device=dev)
     choice = torch.zeros(B, dtype=torch.float64, device=dev)
     gains = torch.zeros(B, octaves.shape[0], dtype=torch.float64, device=dev)
@@ -404,7 +414,8 @@ def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = 
     return choice, (gains if calibrate else None)
 
 
-def plane_scale(levels, x: torch.Tensor, crossover: torch.Tensor, gains: torch.Tensor | None) -> torch.Tensor:
+def plane_scale(levels, x: torch.Tensor, crossover: torch.Tensor, gains: torch.Tensor | None,
+                densities: list[torch.Tensor] | None = None) -> torch.Tensor:
     """Per-plane amplitudes ``(B, C)`` that make the coherent synthesis' variance of every plane,
     at ``x``'s size, equal to ``x``'s sample variance exactly.
 
@@ -415,10 +426,11 @@ def plane_scale(levels, x: torch.Tensor, crossover: torch.Tensor, gains: torch.T
     periodic component lacks, spread over all frequencies (placing it in the lowest octave, as
     the single-level SAR places half of it in its lowest ring, concentrates the variance in a
     few frequencies: the std of 4 draws of coffee fell to 0.86×, docs/real_textures.md), and
-    the per-plane balance. Planes with no variance keep 1.
+    the per-plane balance. Planes with no variance keep 1. ``densities``: as :func:`fit_blend`'s.
     """
     H, W = x.shape[-2:]
-    d = coherent_spectral_density(levels, (H, W), crossover, gains, diagonal=True)  # (B, C, H, Wr)
+    d = coherent_spectral_density(levels, (H, W), crossover, gains, diagonal=True,
+                                  densities=densities)  # (B, C, H, Wr)
     wcol = half_weights(W, d.device).clone()
     d = d * wcol
     d[..., 0, 0] = 0
@@ -587,8 +599,12 @@ class MultiscaleModel:
         bands = gaussian_pyramid(x, self.levels)
         levels = tuple(m.fit(b) for m, b in zip(self.models, bands))
         cands = CROSSOVERS if self.crossover is None else (self.crossover,)
-        c, g = fit_blend(levels, x, cands, self.calibrate)
-        a = plane_scale(levels, x, c, g) if self.calibrate else None
+        # The levels' density diagonals at x's size, once: the blend fit uses their traces, the
+        # plane scale their blend.
+        H, W = x.shape[-2:]
+        dens = _level_densities(levels, (H, W), _grid((H, W), levels[0].coef.device), diagonal=True)
+        c, g = fit_blend(levels, x, cands, self.calibrate, densities=dens)
+        a = plane_scale(levels, x, c, g, densities=dens) if self.calibrate else None
         return MultiscaleParams(levels, self.factor, self.mode, c, g, a)
 
     def _check(self, params: MultiscaleParams, skip_levels: int) -> None:
