@@ -774,17 +774,11 @@ def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, c
     raw = x.to(torch.float64) - x.to(torch.float64).mean((-2, -1), keepdim=True)
     if basis is not None:  # pca2d: the model's planes are the KL components
         raw = torch.einsum("bck,bchw->bkhw", basis.to(torch.float64), raw)
-    bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
-    chol = torch.linalg.cholesky(cov.to(torch.float64))[:, None, None]
-
-    def filt(size):
-        inv = _det_inv(car_transfer(coef, support, size, half=True))[1]
-        return inv @ chol.to(inv.dtype)
-
+    _, inv = _det_inv(car_transfer(coef, support, (min(H, BAND_GRID), min(W, BAND_GRID)), half=True))
     # Not the crop's Moisan spectrum as the target (spectral.moisan_crop_density), unlike the SAR's
     # and GMRF's grey fits: measured on benchmarks/real_textures.py (grey crops, 3 rounds) it
     # helped blur (median 1.66 → 1.38 dB) but broke the native brick (0.98 → 2.14 dB).
-    return fit_colour_band(raw, filt(bgrid))
+    return fit_colour_band(raw, inv @ torch.linalg.cholesky(cov.to(torch.float64)).to(inv.dtype)[:, None, None])
 
 
 # ---------------------------------------------------------------------------- synthesis

@@ -461,7 +461,7 @@ class GMRFEstimator(nn.Module):
             sigma2 = _residual_variance(coef, support, G, offs, fit["n"])
         radial = None
         if getattr(self, "band_limit", False) and min(x.shape[-2:]) >= 16:
-            radial = _fit_band(x, mean, basis, coef, sigma2, support, planes)
+            radial = _fit_band(planes, coef, sigma2, support)
         if self.calibrate:
             grid = (min(x.shape[-2], CHECK_GRID[0]), min(x.shape[-1], CHECK_GRID[1]))
             if radial is None:
@@ -476,16 +476,13 @@ class GMRFEstimator(nn.Module):
         return f"spectral={self.spectral!r}, stabilize={self.stabilize}, tol={self.tol:g}, support={self.support!r}"
 
 
-def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor, coef: torch.Tensor,
-              sigma2: torch.Tensor, support: Support, planes: torch.Tensor | None = None) -> torch.Tensor:
-    """The colour band-limit factor ``(B, K, C, C)`` of the KL planes (``GMRFEstimator(band_limit)``);
-    ``planes``: those planes if already formed."""
+def _fit_band(raw: torch.Tensor, coef: torch.Tensor, sigma2: torch.Tensor, support: Support) -> torch.Tensor:
+    """The colour band-limit factor ``(B, K, C, C)`` of the KL planes ``raw`` (``GMRFEstimator(band_limit)``)."""
     from .sar import BAND_GRID
 
-    H, W = x.shape[-2:]
-    raw = (kl_forward(x.to(torch.float64), mean.to(torch.float64), basis.to(torch.float64)) if planes is None
-           else planes.to(torch.float64))
+    H, W = raw.shape[-2:]
     bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
+
     def filt(size):
         den = gmrf_denominator(coef, support, size)
         return torch.diag_embed((sigma2.to(torch.float64)[..., None, None] / den).sqrt().permute(0, 2, 3, 1))

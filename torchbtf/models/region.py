@@ -568,12 +568,12 @@ class StationaryRegion:
             # the point found within it follows f's rounding (a batch may differ from a single
             # entry by up to the precision).
             d_good = ray(good)
-            f_good = min_abs(d_good) - tol
-            f_hi = min_abs(ray(hi)) - tol
+            # f at the two ends, Illinois-weighted (halving keeps the sign, which is all the
+            # choice between secant and bisection needs)
+            ga, gb = min_abs(d_good) - tol, min_abs(ray(hi)) - tol
             eps = (hi - good) * 2.0 ** -steps
             hist = [hi - good] * 3  # the bracket's widths over the last three steps
             last = torch.zeros_like(todo, dtype=torch.int8)  # 1: good moved last, −1: hi moved last
-            ga, gb = f_good.clone(), f_hi.clone()  # the Illinois-weighted end values
             for _ in range(3 * steps):
                 w = hi - good
                 active = todo & (w > eps)
@@ -581,7 +581,7 @@ class StationaryRegion:
                     break
                 sec = good + w * ga / (ga - gb).clamp_min(1e-300)
                 sec = torch.minimum(torch.maximum(sec, good + 0.5 * eps), hi - 0.5 * eps)
-                use = (f_hi < 0) & (f_good > 0) & (w <= 0.5 * hist[0])
+                use = (gb < 0) & (ga > 0) & (w <= 0.5 * hist[0])
                 mid = torch.where(active, torch.where(use, sec, 0.5 * (good + hi)), good)
                 d_mid = ray(mid)
                 ok = self._path_ok(ray, good, mid, d_good, d_mid, tol) & self._winding_ok(d_mid)
@@ -592,10 +592,8 @@ class StationaryRegion:
                 gb = torch.where(up & (last == 1), 0.5 * gb, gb)
                 ga = torch.where(down & (last == -1), 0.5 * ga, ga)
                 good = torch.where(up, mid, good)
-                f_good = torch.where(up, f_mid, f_good)
                 ga = torch.where(up, f_mid, ga)
                 hi = torch.where(down, mid, hi)
-                f_hi = torch.where(down, f_mid, f_hi)
                 gb = torch.where(down, f_mid, gb)
                 last = torch.where(up, 1, torch.where(down, -1, last)).to(torch.int8)
                 d_good = torch.where(up.view(-1, *[1] * (d_mid.dim() - 1)), d_mid, d_good)

@@ -1046,12 +1046,7 @@ class _FactorBuilder:
         self.lower = tuple(torch.empty(B, C - 1 - j, H, Wr, dtype=dtype, device=device) for j in range(C - 2, -1, -1))
         self.ok, self.dc = True, True
 
-    def add(self, vals: torch.Tensor, rows: slice, sub: int = 64) -> None:
-        # Sub-blocks of ``sub`` rows: the ~20 float64 planes of the algebra stay in L2.
-        for r in range(0, vals.shape[-2], sub):
-            self._add(vals[..., r:r + sub, :], slice(rows.start + r, rows.start + min(r + sub, vals.shape[-2])))
-
-    def _add(self, vals: torch.Tensor, rows: slice) -> None:
+    def add(self, vals: torch.Tensor, rows: slice) -> None:
         if not self.ok:
             return
         D, L, bad = _cholesky_planes(vals)
@@ -1131,14 +1126,10 @@ def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = 
     dtype = params.coef.dtype  # params.dtype, without the dataclass walk (per-sample path)
     if filt is None:
         filt = sar_filter(params, (H, W), _complex_of(dtype), tol)
-    y = None
-    if noise is None and factor is not None and (factor.dc or zero_mean):
+    through_factor = noise is None and factor is not None and (factor.dc or zero_mean)
+    if through_factor:
         e = _half_spectrum_noise((B, C, H, W), dtype, filt.device, generator, 1.0 / math.sqrt(2 * H * W),
                                  None if factor.folded else True)
-        torch.view_as_real(e).mul_(factor.scale)
-        for j, u in zip(range(C - 2, -1, -1), factor.lower):  # column j of U, last first (in place)
-            e[:, j + 1:].addcmul_(u, e[:, j:j + 1])
-        y = e
     elif noise is None:
         # Drawn at the scale that makes an unnormalised inverse FFT give the field:
         # sqrt(N / 2) (the spectrum of unit noise) times 1 / N (the inverse DFT). On the CPU the
@@ -1152,8 +1143,11 @@ def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = 
         raise ValueError("noise contains NaN/Inf values")
     else:
         e = torch.fft.rfft2(noise.to(dtype), norm="forward")
-    if y is not None:  # drawn through the factor
-        pass
+    if through_factor:  # U · (D ⊙ ε̂) in place: the real scale, then column j of U, last first
+        y = e
+        torch.view_as_real(y).mul_(factor.scale)
+        for j, u in zip(range(C - 2, -1, -1), factor.lower):
+            y[:, j + 1:].addcmul_(u, y[:, j:j + 1])
     elif filt.dim() == 4:
         y = filt * e
     else:
@@ -2318,8 +2312,8 @@ class SARSynthesizer(nn.Module):
         itself. ``"cholesky"``: through the per-frequency Cholesky factor of the field's
         cross-spectral density (:class:`DrawFactor`), the same random field with a third fewer
         complex multiply-adds per sample, for a one-time factorisation when the filter is
-        built (measured at 512²×3 against one noise + rfft2 + irfft2: warm 0.88× instead of
-        0.94×, cold 6.9× instead of 4.3×; :class:`~torchbtf.data.TextureStream` uses it). A seed gives a different
+        built (measured at 512²×3 against one noise + rfft2 + irfft2: warm 0.83× instead of
+        0.92×, cold 6.1× instead of 4.3×; :class:`~torchbtf.data.TextureStream` uses it). A seed gives a different
         image under each; explicit ``noise`` always goes through the filter.
 
     Shape:

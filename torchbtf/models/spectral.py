@@ -100,18 +100,20 @@ def _smooth_spectrum(u: torch.Tensor) -> torch.Tensor:
     # v[:, -1] = -b), so its DFT is two outer products of 1-D DFTs: no 2-D forward FFT.
     a = torch.fft.rfft(u[..., -1, :] - u[..., 0, :])  # (..., w // 2 + 1)
     b = torch.fft.fft(u[..., :, -1] - u[..., :, 0])  # (..., h)
-    p1, p2 = _smooth_kernels(h, w, u.dtype, str(u.device))
+    p1, p2 = _smooth_kernels(h, w, u.dtype, str(u.device), True)
     s_hat = a.unsqueeze(-2) * p1
     s_hat += b.unsqueeze(-1) * p2
     return s_hat
 
 
 @functools.lru_cache(maxsize=16)
-def _smooth_kernels(h: int, w: int, dtype: torch.dtype, device: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """``(1 − e^{iθ}) / D`` and ``(1 − e^{iφ}) / D`` on the rfft half grid (``D`` the Laplacian's
-    symbol; 0 at DC, whose smooth part is free): the smooth part's spectrum is ``a·p1 + b·p2``."""
+def _smooth_kernels(h: int, w: int, dtype: torch.dtype, device: str, half: bool
+                    ) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(1 − e^{iθ}) / D`` and ``(1 − e^{iφ}) / D`` on the rfft half grid (``half``) or the full
+    grid (``D`` the Laplacian's symbol; 0 at DC, whose smooth part is free): the smooth part's
+    spectrum is ``a·p1 + b·p2``."""
     q = 2 * math.pi * torch.arange(h, dtype=dtype, device=device) / h
-    r = 2 * math.pi * torch.arange(w // 2 + 1, dtype=dtype, device=device) / w
+    r = 2 * math.pi * torch.arange(w // 2 + 1 if half else w, dtype=dtype, device=device) / w
     denom = 2 * torch.cos(q)[:, None] + 2 * torch.cos(r)[None, :] - 4
     denom[0, 0] = 1.0
     inv = 1 / denom
@@ -166,17 +168,12 @@ def moisan_crop_density(c: torch.Tensor, H: int, W: int) -> torch.Tensor:
     RC = torch.fft.ifft(torch.fft.fft(G, dim=-1), dim=-2) * H  # Σ G(n, x) e^{−iφx + iθn}
     UR = torch.fft.fft(torch.fft.fft(fold((at(n - H + 1, dx) - at(n, dx)) * tx, W, -1), dim=-1), dim=-2)
     UC = torch.fft.fft(torch.fft.fft(fold((at(dn, x - W + 1) - at(dn, x)) * tn[:, None], H, -2), dim=-2), dim=-1)
-    q = 2 * math.pi * torch.arange(H, dtype=dt, device=dev) / H
-    r = 2 * math.pi * torch.arange(W, dtype=dt, device=dev) / W
-    al, be = (1 - torch.exp(1j * q))[:, None], (1 - torch.exp(1j * r))[None, :]
-    den = 2 * torch.cos(q)[:, None] + 2 * torch.cos(r)[None, :] - 4
-    den[0, 0] = 1.0
-    b = 1 / den
-    b[0, 0] = 0.0
-    tr = lambda v: v.transpose(-3, -4)
-    SS = (b * b) * ((al.abs() ** 2) * RR[..., None, :] + (be.abs() ** 2) * CC[..., :, None]
-                    + al * be.conj() * RC + be * al.conj() * tr(RC).conj())
-    US = b * (al.conj() * UR + be.conj() * UC)  # E[û_i ŝ_j*] (b is real)
+    # ŝ = p1 R̂ + p2 Ĉ with periodic_component's own kernels (p1 = α b, p2 = β b; b real)
+    p1, p2 = _smooth_kernels(H, W, dt, str(dev), False)
+    tr = lambda v: v.transpose(-3, -4)  # (i, j) → (j, i)
+    SS = (p1.abs() ** 2 * RR[..., None, :] + p2.abs() ** 2 * CC[..., :, None]
+          + p1 * p2.conj() * RC + p2 * p1.conj() * tr(RC).conj())
+    US = p1.conj() * UR + p2.conj() * UC  # E[û_i ŝ_j*]
     return (UU - US - tr(US).conj() + SS) / (H * W)
 
 
@@ -310,10 +307,11 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     for a, b in zip([0, *counts[:-1]], counts):
         x = X[:, :, a:b].reshape(B, C, -1)
         sums.append(x @ x.transpose(1, 2))
+    sums = torch.stack(sums, 1)  # (B, K, C, C)
     tw = torch.zeros(K, dtype=torch.float64, device=raw.device).index_add_(0, idx.clamp_min(0), wt)
-    T = torch.stack(sums, 1) / (H * W) / tw.clamp_min(1e-300)[:, None, None]  # (B, K, C, C)
+    T = sums / (H * W) / tw.clamp_min(1e-300)[:, None, None]
     # The crop's smooth part: the planes' covariance minus their periodic components' (Parseval).
-    smooth = (torch.einsum("bihw,bjhw->bij", raw, raw) - torch.stack(sums, 0).sum(0) / (H * W)) / (H * W)
+    smooth = (torch.einsum("bihw,bjhw->bij", raw, raw) - sums.sum(1) / (H * W)) / (H * W)
     share = torch.as_tensor(BAND_SMOOTH_SHARE if smooth_share is None else smooth_share, dtype=torch.float64,
                             device=raw.device).expand(B)
     T[:, 0] += share[:, None, None] * smooth * (H * W) / tw[0].clamp_min(1e-300)
