@@ -87,3 +87,28 @@ def test_selected_support_stays_within_its_byte_budget():
     with pytest.raises(ValueError, match="constant"):
         select_support(torch.full((1, 3, 32, 32), 0.5))
     assert isinstance(sup, Support)
+
+
+def test_a_shrink_to_the_region_edge_leaves_no_spectral_line(monkeypatch):
+    # A 2x upsampled crop has no power at the Nyquist frequency; the LS fit crosses a unit root
+    # there and a shrink that stopped at the region's edge (|det Λ| = 10 tol) left a line holding
+    # most of the variance: 16-draw std 0.42x and a spectral spread of 1 frequency. The spread
+    # guard (sar.SPREAD_FRACTION) shrinks on until the density is not far more concentrated than
+    # the crop's periodogram.
+    from torchbtf.models import sar
+
+    x = real_texture("chelsea", "upsample2", size=192)
+
+    def fit_and_draw():
+        r, p = _std_ratio(SAREstimator(stabilize=True), SARSynthesizer(), x, seeds=16)
+        n = sar._spread(sar._inverse_power(p.coef.double(), p.support, (192, 192)), p.sigma2, (192, 192))
+        return r, p, n
+
+    r, p, n = fit_and_draw()
+    z = sar.periodic_component(x - x.mean((-2, -1), keepdim=True))
+    assert float(p.shrink[0]) < 1
+    assert float((n / sar._data_spread(z)).min()) > 0.25, n
+    assert float((r - 1).abs().max()) < 0.1, r
+    monkeypatch.setattr(sar, "SPREAD_FRACTION", 0.0)  # the guard off: the line is back
+    r, p, n = fit_and_draw()
+    assert float(n.max()) < 2 and float(r.min()) < 0.7, (n, r)

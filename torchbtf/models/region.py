@@ -523,7 +523,8 @@ class StationaryRegion:
         return d.flatten(1).amin(1) >= tol
 
     def shrink(self, coef: torch.Tensor, tol: float | None = None, samples: int = 16, steps: int = 24,
-               accept: Callable[[torch.Tensor], torch.Tensor] | None = None) -> torch.Tensor:
+               accept: Callable[[torch.Tensor], torch.Tensor] | None = None, accept_steps: int | None = None
+               ) -> torch.Tensor:
         """Largest factor ``c ∈ [0, 1]`` per entry with the segment ``0 → c·coef`` in the region.
 
         The path ``0 → coef`` is checked at ``samples`` points; the first failing interval is
@@ -532,8 +533,8 @@ class StationaryRegion:
         the result is on the valid side, within ``2**-steps / samples`` of the boundary.
         ``accept(c) -> (B,) bool`` is an extra condition of the model (e.g. the CAR recursion's
         spectral radius, SAR's variance ratio), assumed to hold up to some ``c`` and fail
-        beyond; it is bisected on ``[0, c_region]`` only where it fails at ``c_region``.
-        ``tol`` defaults to the region's.
+        beyond; it is bisected on ``[0, c_region]`` only where it fails at ``c_region``, in
+        ``accept_steps`` steps (default ``steps``). ``tol`` defaults to the region's.
 
         Shape:
             coef ``(B, T)`` → ``(B,)`` float64.
@@ -601,7 +602,7 @@ class StationaryRegion:
             fail = ~accept(good)
             if fail.any():
                 lo, hi = torch.zeros_like(good), good.clone()
-                for _ in range(steps):
+                for _ in range(steps if accept_steps is None else accept_steps):
                     mid = 0.5 * (lo + hi)
                     ok = accept(mid)
                     lo = torch.where(fail & ok, mid, lo)

@@ -112,6 +112,17 @@ COLOUR_MOISAN = False
 # _spread) is at least BAND_MIN_SPREAD (docs/real_textures.md).
 BAND_MIN_SPREAD = 15.0
 BAND_SHARE_FALLBACK = (0.25, 0.0)
+# With stabilize, a fit whose density (σ² / |Λ|², before the band factor) is concentrated in far
+# fewer frequencies than the periodic planes' periodogram (_spread, scaled to the image's size:
+# below SPREAD_FRACTION of it) is shrunk until it is not. A shrink that stops at the region's
+# edge (|det Λ| = 10 tol at a real frequency where a band-limited crop has no power, e.g. the
+# Nyquist frequency of a 2x upsampled one) leaves a spectral line holding most of the variance:
+# a draw's std then depends on the output size and on one Gaussian (chelsea upsample2 at 192²:
+# 16-draw std 0.42x, spread 1.0 against the crop's 46-70, spectrum distance 32.8 dB). A smooth
+# density's spread is about twice its periodogram's (whose powers are exponential), so 0.5 is a
+# model 4x more concentrated than the data (benchmarks/real_textures.py, docs/real_textures.md).
+SPREAD_FRACTION = 0.5
+SPREAD_GRID = BAND_GRID  # the density's spread is measured on the band grid (scaled by the area)
 
 
 # ---------------------------------------------------------------------------- params
@@ -1753,6 +1764,9 @@ class SAREstimator(nn.Module):
         degenerate (its implied variance exceeds ``max_variance_ratio`` times the sample
         variance: near-unit-root LS fits of smooth, non-periodic bands), shrink the coefficients
         just enough (bisection on the factor, recorded in ``params.shrink``) instead of raising.
+        Also shrunk: a fit whose density is concentrated in far fewer frequencies than the
+        periodic planes' periodogram (``SPREAD_FRACTION``: a spectral line at the region's edge,
+        where a band-limited crop has no power, would hold most of the variance).
         The variance ratio is always reported in ``params.info["variance_ratio"]``.
     max_variance_ratio : float
         See ``stabilize``; default ``inf`` (no guard): with ``calibrate`` the variance is exact
@@ -1932,16 +1946,31 @@ class SAREstimator(nn.Module):
             bad = ~inside
             if guard:
                 bad = bad | (ratio > self.max_variance_ratio).any(1)
+            # The density's concentration against the data's (SPREAD_FRACTION; bisected to 2^-12).
+            sgrid = (min(grid[0], SPREAD_GRID), min(grid[1], SPREAD_GRID))
+            min_spread = (SPREAD_FRACTION * _data_spread(z) * (sgrid[0] * sgrid[1]) / (z.shape[-2] * z.shape[-1])
+                          if SPREAD_FRACTION > 0 else None)
+
+            def spread_ok(cb, s2, lo):
+                return (_spread(_inverse_power(cb, support, sgrid), s2, sgrid) >= lo).all(1)
+
+            if SPREAD_FRACTION > 0:
+                bad = bad | ~spread_ok(coef, sigma2, min_spread)
             if bad.any():
                 idx = bad.nonzero().flatten()
                 sub = [(G[idx], h[idx], c0[idx]) for G, h, c0 in eqs]
 
-                def ratio_ok(c):
+                def accept(c):
                     cb = coef[idx] * c[:, None]
                     s2 = _residual_variance(cb, sub, slices)
-                    return (_variance_ratio(cb, s2, support, grid, sample_var[idx]) <= self.max_variance_ratio).all(1)
+                    ok = spread_ok(cb, s2, min_spread[idx]) if SPREAD_FRACTION > 0 else torch.ones_like(c, dtype=bool)
+                    if guard:
+                        ok = ok & (_variance_ratio(cb, s2, support, grid, sample_var[idx]) <= self.max_variance_ratio
+                                   ).all(1)
+                    return ok
 
-                shrink[idx] = region.shrink(coef[idx], tol=10 * self.tol, accept=ratio_ok if guard else None)
+                shrink[idx] = region.shrink(coef[idx], tol=10 * self.tol, accept=accept,
+                                            accept_steps=None if guard else 12)
             if bad.any():
                 coef = coef * shrink[:, None]
                 # σ̂ must be the residual variance of the shrunk coefficients.
@@ -2130,6 +2159,17 @@ class SAREstimator(nn.Module):
 
     def extra_repr(self) -> str:
         return f"method={self.method!r}, spectral={self.spectral!r}, support={self.support!r}"
+
+
+def _data_spread(z: torch.Tensor) -> torch.Tensor:
+    """Effective number of half-plane frequencies ``(Σ P)² / Σ P²`` of each plane's periodogram, ``(B, C)``.
+
+    ``z (B, C, H, W)``: zero-mean (periodic) planes; DC excluded, conjugate twins once with
+    their weight (as :func:`_spread`).
+    """
+    P = _abs2(torch.fft.rfft2(z.to(torch.float64))) * _half_weights(z.shape[-1], z.device)
+    P[..., 0, 0] = 0
+    return P.sum((-2, -1)) ** 2 / (P * P).sum((-2, -1)).clamp_min(1e-300)
 
 
 def _spread(power: torch.Tensor, sigma2: torch.Tensor, size) -> torch.Tensor:
