@@ -5,6 +5,8 @@ import pytest
 import torch
 
 from torchbtf import (
+    CAREstimator,
+    CARSynthesizer,
     GMRFEstimator,
     GMRFSynthesizer,
     SAREstimator,
@@ -112,3 +114,30 @@ def test_a_shrink_to_the_region_edge_leaves_no_spectral_line(monkeypatch):
     monkeypatch.setattr(sar, "SPREAD_FRACTION", 0.0)  # the guard off: the line is back
     r, p, n = fit_and_draw()
     assert float(n.max()) < 2 and float(r.min()) < 0.7, (n, r)
+
+
+def test_a_near_unit_root_car_fit_leaves_no_spectral_line(monkeypatch):
+    # The Bayesian CAR fit of a 2x upsampled grass crop has a recursion spectral radius 1.0006 and
+    # det B_t near 0 at the low frequency (6, 11)/192; the radius guard's shrink (to 0.999) kept a
+    # line there holding 93% of the variance (spread 1.1 frequencies against the crop's 215): the
+    # draws' std scattered with cv 0.30 over seeds. The SAR's spread guard (sar.SPREAD_FRACTION)
+    # shrinks on until the density is not far more concentrated than the crop's periodogram.
+    from torchbtf.models import car, sar
+
+    x = real_texture("grass", "upsample2", size=192, dtype=torch.float32)
+
+    def fit_and_draw():
+        p = CAREstimator(stabilize=True)(x)
+        ys = torch.cat([CARSynthesizer()(p, (192, 192), generator=torch.Generator().manual_seed(s)) for s in range(8)])
+        r = ys.double().std(dim=(-2, -1))[:, 0] / x.double().std()
+        n = car._density_spread(p.coef.double(), p.noise_cov.double(), p.support, (192, 192))
+        return r, p, n
+
+    r, p, n = fit_and_draw()
+    z = sar.periodic_component(x - x.mean((-2, -1), keepdim=True))
+    assert float(p.shrink[0]) < 0.995
+    assert float((n / sar._data_spread(z)).min()) > 0.25, n
+    assert float(r.std() / r.mean()) < 0.1 and abs(float(r.mean()) - 1) < 0.1, r
+    monkeypatch.setattr(sar, "SPREAD_FRACTION", 0.0)  # the guard off: the line is back
+    r, p, n = fit_and_draw()
+    assert float(n.max()) < 2 and float(r.std() / r.mean()) > 0.2, (n, r)

@@ -37,6 +37,7 @@ from .spectral import (
     half_weights,
     kl_basis,
     kl_inverse,
+    periodic_component,
 )
 
 __all__ = [
@@ -356,6 +357,17 @@ def _region(support: Support, size=CHECK_GRID, tol: float = DEFAULT_TOL) -> Stat
     return StationaryRegion(det, tol, det_along=along, grid=tuple(size), layout="full")
 
 
+def _density_spread(coef: torch.Tensor, cov: torch.Tensor, support: Support, size) -> torch.Tensor:
+    """:func:`torchbtf.models.sar._spread` of the density ``B_t^{-1} Σ B_t^{-H}`` (before the band
+    factor) on the rfft half grid of ``size``, ``(B, C)``: its diagonal is ``Σ_j |(B_t^{-1} Σ^{1/2})_ij|²``."""
+    from .sar import _abs2, _spread
+
+    _, inv = _det_inv(car_transfer(coef, support, size, half=True))
+    L = torch.linalg.cholesky(cov.to(torch.float64)).to(inv.dtype)
+    power = _abs2(inv @ L[:, None, None]).permute(0, 3, 4, 1, 2)  # (B, C, C, H, W // 2 + 1)
+    return _spread(power, torch.ones_like(cov[..., 0], dtype=torch.float64), size)
+
+
 def _recursion_ok(coef: torch.Tensor, support: Support):
     """``c (B,) ↦`` whether the recursion of ``c · coef`` is safely stable: spectral radius
     below ``RADIUS_MARGIN`` (a margin below 1, so that float32 rounding of the stored
@@ -630,6 +642,9 @@ class CAREstimator(nn.Module):
     stabilize : bool
         If the fit is invalid (``min |det B_t| < tol`` on a 128×128 grid, or a diverging
         recursion), shrink the coefficients just enough (to ``10·tol``) instead of raising.
+        Also shrunk, as the SAR's (:data:`torchbtf.models.sar.SPREAD_FRACTION`): a fit whose
+        density is concentrated in far fewer frequencies than the crop's periodogram (a
+        near-unit-root line at a real frequency would hold most of the variance).
     tol : float
         Validity tolerance on ``min_t |det B_t|``.
     calibrate : bool
@@ -705,6 +720,29 @@ class CAREstimator(nn.Module):
         region = _region(support, tol=self.tol)
         rad = _spectral_radius(coef, support)
         bad = ~region.contains(coef) | (rad >= RADIUS_MARGIN)
+        # With stabilize, SAR's spread guard (sar.SPREAD_FRACTION): a near-unit-root fit whose
+        # density is far more concentrated than the crop's periodogram (a spectral line, where the
+        # recursion's radius bound stopped the shrink, holding most of the variance) is shrunk on.
+        from . import sar
+
+        min_spread = None
+        if self.stabilize and sar.SPREAD_FRACTION > 0:
+            sgrid = (min(x.shape[-2], sar.SPREAD_GRID), min(x.shape[-1], sar.SPREAD_GRID))
+            raw = x.to(torch.float64) - mean.to(torch.float64)[..., None, None]
+            if basis is not None:  # pca2d: the model's planes are the KL components
+                raw = torch.einsum("bck,bchw->bkhw", basis.to(torch.float64), raw)
+            min_spread = (sar.SPREAD_FRACTION * sar._data_spread(periodic_component(raw))
+                          * (sgrid[0] * sgrid[1]) / (x.shape[-2] * x.shape[-1]))
+
+            def spread_ratio(cb, j):  # worst plane's spread over its floor, with Σ̂ the residual's of cb
+                cv = _lambda(fit["V"][j], cb, support) / fit["beta"]
+                if self.spectral == "pca2d":
+                    cv = torch.diag_embed(torch.diagonal(cv, dim1=1, dim2=2))
+                return (_density_spread(cb, cv, support, sgrid) / min_spread[j]).amin(1)
+
+            ok = (~bad).nonzero().flatten()
+            if len(ok):
+                bad[ok] = spread_ratio(coef[ok], ok) < 1
         if bad.any():
             if not self.stabilize:
                 b = int(bad.nonzero()[0])
@@ -718,6 +756,12 @@ class CAREstimator(nn.Module):
             idx = bad.nonzero().flatten()
             shrink[idx] = region.shrink(coef[idx], tol=10 * self.tol, steps=24,
                                         accept=_recursion_ok(coef[idx], support))
+            if min_spread is not None:  # below that, the spread guard's factor (bisected to 2^-12, as SAR's)
+                j = idx[spread_ratio(coef[idx] * shrink[idx, None], idx) < 1]
+                if len(j):
+                    base = coef[j] * shrink[j, None]
+                    shrink[j] = shrink[j] * sar._shrink_each(lambda c: spread_ratio(base * c[:, None], j), len(j),
+                                                             1.0, 12, coef.device)
             coef = coef * shrink[:, None]
             # Σ̂ must be the residual covariance of the shrunk coefficients.
             cov = _lambda(fit["V"], coef, support) / fit["beta"]
