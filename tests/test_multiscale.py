@@ -136,8 +136,7 @@ def test_crossover_zero_is_the_single_level_model():
     x = _gaussian_field(64, 1, channels=3)
     sup = Support.nearest(10, planes=3)
     p = MultiscaleModel(levels=3, support=sup, stabilize=True, crossover=0.0, calibrate=False).fit(x)
-    single = MultiscaleModel(levels=1, support=sup, stabilize=True, mode="independent", band_form="gains",
-                             band_moisan=False).fit(x).levels[0]  # (the coherent levels' band factor)
+    single = MultiscaleModel(levels=1, support=sup, stabilize=True, mode="independent").fit(x).levels[0]
     assert torch.allclose(p.levels[0].coef, single.coef)
     S = coherent_spectral_density(p.levels, (48, 40), p.crossover)
     ref = single.spectral_density((48, 40))
@@ -170,16 +169,21 @@ def test_coherent_sample_shapes_mean_and_skip_levels():
 
 def test_coherent_state_round_trip_and_old_files_are_independent():
     x = torch.cat([builtin_texture(size=32), builtin_texture(size=32).flip(-1)])
-    m = MultiscaleModel(levels=2, stabilize=True)
-    p = m.fit(x)
-    tensors, meta = p.to_state()
-    q = MultiscaleParams.from_state(tensors, meta)
-    assert q.mode == "coherent" and torch.equal(q.crossover, p.crossover) and torch.equal(q.gains, p.gains)
-    assert p.gains.shape[0] == 2 and torch.equal(p.select(1).gains, p.gains[1:])
-    assert torch.equal(p.select(1).crossover, p.crossover[1:])
-    a = m.sample(p, (40, 40), generator=torch.Generator().manual_seed(3))
-    b = m.sample(q, (40, 40), generator=torch.Generator().manual_seed(3))
-    assert torch.equal(a, b)
+    for calibrate in (True, "octaves"):
+        m = MultiscaleModel(levels=2, stabilize=True, calibrate=calibrate)
+        p = m.fit(x)
+        tensors, meta = p.to_state()
+        q = MultiscaleParams.from_state(tensors, meta)
+        assert q.mode == "coherent" and torch.equal(q.crossover, p.crossover) and torch.equal(q.scale, p.scale)
+        if calibrate == "octaves":
+            assert torch.equal(q.gains, p.gains)
+            assert p.gains.shape[0] == 2 and torch.equal(p.select(1).gains, p.gains[1:])
+        else:
+            assert p.gains is None and q.gains is None
+        assert torch.equal(p.select(1).crossover, p.crossover[1:])
+        a = m.sample(p, (40, 40), generator=torch.Generator().manual_seed(3))
+        b = m.sample(q, (40, 40), generator=torch.Generator().manual_seed(3))
+        assert torch.equal(a, b)
     # A state written before the coherent mode (no "mode") loads as the paper's levels.
     old = MultiscaleModel(levels=2, stabilize=True, mode="independent").fit(x)
     t2, m2 = old.to_state()
@@ -215,17 +219,18 @@ def test_coherent_mode_needs_sar():
 
 
 def test_calibrated_octave_power_of_a_real_colour_texture():
-    # Every octave of the synthesis (4 draws, summed over planes) within 1 dB of the training
-    # photograph's (its periodic component) lifted by the crop's smooth part (the per-plane
-    # variance calibration spreads what the periodic component lacks over every octave: for this
-    # wood crop 5.5 dB); the plain single level is off by more than 2 dB.
+    # calibrate="octaves" (with the levels' band factor before this default: gains, no Moisan
+    # rounds): every octave of the synthesis (4 draws, summed over planes) within 1 dB
+    # of the training photograph's (its periodic component) lifted by the crop's smooth part (the
+    # per-plane variance calibration spreads what the periodic component lacks over every octave:
+    # for this wood crop 5.5 dB); the plain single level is off by more than 2 dB.
     from torchbtf.metrics import _periodic_component
 
     x = builtin_texture(size=128, dtype=torch.float64)
     n = 128
     y = _periodic_component(x)
     ex = _octaves((torch.fft.rfft2(y - y.mean((-2, -1), keepdim=True)).abs() ** 2).sum(1)[0] / (n * n), n)
-    coh = MultiscaleModel(levels=3, stabilize=True)
+    coh = MultiscaleModel(levels=3, stabilize=True, calibrate="octaves", band_form="gains", band_moisan=False)
     got = _octaves(_mean_periodogram(coh, coh.fit(x), n, 4), n) - ex
     plain = MultiscaleModel(levels=1, stabilize=True, mode="independent")
     off = _octaves(_mean_periodogram(plain, plain.fit(x), n, 4), n) - ex
@@ -280,3 +285,56 @@ def test_diagonal_and_trace_densities_are_those_of_the_full_density():
     grid = _grid((40, 36), torch.device("cpu"))
     for full, tr in zip(_level_densities(p.levels, (40, 36), grid), _level_densities(p.levels, (40, 36), grid, trace=True)):
         assert torch.allclose(tr, torch.diagonal(full, dim1=1, dim2=2).real.sum(-1), rtol=1e-10, atol=0)
+
+
+def _spec_db(model, p, x, seeds=4):
+    from torchbtf import metrics
+
+    n = x.shape[-1]
+    return sum(float(metrics.texture_distance(model.sample(p, (n, n), generator=torch.Generator().manual_seed(s))
+                                              .clamp(0, 1), x)["spectrum_db"].mean()) for s in range(seeds)) / seeds
+
+
+@pytest.mark.parametrize("name", ["coffee", "immunohistochemistry"])
+def test_default_coherent_model_is_as_good_as_the_single_sar_on_real_colour_crops(name):
+    # The finest level is the single SAR (colour matrix band factor) and the crossover is chosen
+    # after the exact per-plane scale: the same 4 seeds' spectrum distance as the single SAR's
+    # within 0.15 dB; the previous default (per-component gains on every level, octave gains)
+    # was 0.5 dB or more worse (measured 6.40 / 2.21 dB against 2.56 / 0.72).
+    from torchbtf.textures import real_texture
+
+    x = real_texture(name, "native", 96, dtype=torch.float32)
+    single = MultiscaleModel(levels=1, stabilize=True, mode="independent")
+    ref = _spec_db(single, single.fit(x), x)
+    coh = MultiscaleModel(levels=3, stabilize=True)
+    p = coh.fit(x)
+    assert p.gains is None and p.scale is not None
+    got = _spec_db(coh, p, x)
+    old = MultiscaleModel(levels=3, stabilize=True, calibrate="octaves", band_form="gains", band_moisan=False)
+    before = _spec_db(old, old.fit(x), x)
+    assert got < ref + 0.15 and before > ref + 0.5, (got, ref, before)
+
+
+def test_crossover_choice_avoids_variance_in_a_handful_of_frequencies():
+    # brick upsample2: every candidate's density puts some plane's variance in fewer than
+    # BAND_MIN_SPREAD (15) effective frequencies; the choice is then the most spread one (a draw's
+    # std scatters by about 1 / (2 sqrt(n))), not the best ring fit (c = 1/8, spread 5.4).
+    from torchbtf.models.spectral import half_weights
+    from torchbtf.multiscale import CROSSOVERS, fit_blend_scaled
+    from torchbtf.textures import real_texture
+
+    x = real_texture("brick", "upsample2", 96, dtype=torch.float32)
+    p = MultiscaleModel(levels=3, stabilize=True).fit(x)
+
+    def spread(c):
+        d = coherent_spectral_density(p.levels, (96, 96), torch.tensor([c], dtype=torch.float64), diagonal=True)
+        d = d * half_weights(96, d.device)
+        d[..., 0, 0] = 0
+        return float((d.sum((-2, -1)) ** 2 / (d * d).sum((-2, -1))).min())
+
+    spreads = {c: spread(c) for c in CROSSOVERS}
+    assert max(spreads.values()) < 15
+    assert spreads[float(p.crossover[0])] == max(spreads.values())
+    c0, a0 = fit_blend_scaled(p.levels, x, min_spread=0.0)
+    assert spreads[float(c0[0])] < spreads[float(p.crossover[0])] - 1, spreads
+    assert a0.shape == p.scale.shape

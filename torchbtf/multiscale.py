@@ -15,10 +15,14 @@ one filter times white noise and one inverse FFT: the single-level cost (the fil
 once per size, is cached). Above the crossover the filter *is* the finest level's SAR filter;
 only the low-frequency box where coarser levels contribute gets the Cholesky factor of the
 blended density. At fit time, per image, the crossover is chosen among :data:`CROSSOVERS` (0:
-the finest level alone, i.e. ``levels=1``) and, with ``calibrate`` (default), one gain per
-octave makes the model's power in every octave equal to the training image's (the SAR fits
-get the octave powers wrong by 1-7 dB at the coarsest scales: near-unit-root fits of a few
-coefficients). Stored: the levels' SAR params, the crossover, the gains.
+the finest level alone, i.e. ``levels=1``) with, by default (``calibrate=True``), one amplitude
+per plane that gives every plane the training image's variance exactly: the candidate whose
+so-scaled density best fits the image's ring spectrum among those whose variance is not held
+by a handful of frequencies (:func:`fit_blend_scaled`). The levels fit their own band factors
+(the finest is the single SAR). ``calibrate="octaves"`` adds per-octave gains that make the
+model's power in every octave the training image's periodic component's (:func:`fit_blend`;
+the default before the levels had band factors: worse on real textures since). Stored: the
+levels' SAR params, the crossover, the amplitudes (and the octave gains).
 
 ``mode="independent"``: the paper's variant. One factor model per **Laplacian** level, each
 band synthesized independently at its own size (level ``k`` at ``size / 2^k``) and the pyramid
@@ -49,20 +53,26 @@ from .models.base import (
 from .models.spectral import half_weights
 from .pyramid import collapse, gaussian_pyramid, laplacian_pyramid, level_sizes
 
-__all__ = ["CROSSOVERS", "MODES", "MultiscaleModel", "MultiscaleParams", "coherent_filter", "coherent_spectral_density",
-           "fit_blend", "octave_gain", "plane_scale", "select_crossover"]
+__all__ = ["COARSE_OPTIONS", "CROSSOVERS", "MODES", "MultiscaleModel", "MultiscaleParams", "coherent_filter",
+           "coherent_spectral_density", "fit_blend", "fit_blend_scaled", "octave_gain", "plane_scale",
+           "select_crossover"]
 
 MODES = ("coherent", "independent")
 # Candidate crossovers [cycles per pixel of a level's own lattice], chosen per image at fit time
 # (select_crossover); 0 = the finest level alone. benchmarks/multiscale.py measures them.
 CROSSOVERS = (0.0, 1 / 32, 1 / 16, 1 / 8, 1 / 4)
-# SAR pyramid levels (coherent, or independent with levels > 1) fit per-component band gains
-# (SAREstimator band_form="gains", 240 B per colour level), not the single SAR's colour matrices
-# (612 B). Coherent ms3 on benchmarks/real_textures.py: matrices on every level gave models up to
-# 5088 B; on the finest level only (its support within 760 B) 4011 B and median spectrum
-# distances 1.04 / 1.21 / 1.98 / 0.97 dB against 1.21 / 1.24 / 2.40 / 1.56, but one 4-draw std
-# at 0.898x (coffee JPEG; 32 draws: 1.015x) and octave powers up to 1.09 dB off the crop's
-# (docs/real_textures.md).
+# Coherent SAR pyramids: the finest level is the single SAR (its colour matrix band factor, the
+# crop's Moisan spectrum as the grey gains' target); the coarser levels (COARSE_OPTIONS) fit
+# per-component gains (240 B per colour level instead of the matrices' 612 B) with one Moisan
+# round on data-driven supports within 1000 B: a colour 3-level model within 4 kB (3991 B at most
+# on benchmarks/real_textures.py). Measured there (median spec dB, native / upsample2 / blur /
+# JPEG) and on the BTF whole fit (benchmarks/speed.py, factor models): 3 rounds 0.87 / 0.83 /
+# 1.25 / 1.00 but 2.7 s; 1 round 0.87 / 0.91 / 1.42 / 1.02, 2.2 s; none 0.95 / 0.91 / 1.47 / 0.87,
+# 2.0 s; matrices on every level with 500-B supports 0.87 / 0.83 / 1.29 / 0.88 but 3.8 s (the
+# 30-term supports' LS fits leave the stationary region: shrinks); the previous default (gains
+# and octave gains on every level) 1.21 / 1.24 / 2.40 / 1.51, 2.1 s (docs/real_textures.md).
+# Independent SAR pyramids with levels > 1 fit per-component band gains.
+COARSE_OPTIONS = {"band_form": "gains", "support_bytes": 1000, "band_moisan": 1}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -356,41 +366,13 @@ def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = 
     Shape:
         ``x (B, C, H, W)`` (the training image) → crossover ``(B,)``, gains ``(B, J)`` or None.
     """
-    from .models.sar import _abs2
-    from .models.spectral import periodic_spectrum
-
     H, W = x.shape[-2:]
     B = x.shape[0]
     dev = levels[0].coef.device
-    Y = periodic_spectrum(x.to(dev))
-    Y[..., 0, 0] = 0  # the mean
-    P = _abs2(Y).sum(1) / (H * W)  # (B, H, Wr)
     grid = _grid((H, W), dev)
-    f = _radial_frequency((H, W), grid)
-    wcol = half_weights(W, dev)
-    rings = [((f > 0.5 * j / 16) & (f <= 0.5 * (j + 1) / 16)) for j in range(16)]
-    rings = torch.stack([m for m in rings if bool(m.any())]).to(torch.float64) * wcol  # (nb, H, Wr)
-    octaves = _octave_masks((H, W), grid)
-    # Weights, gains and masks depend on the frequency only through |f|: every power is first
-    # averaged over the frequencies of one |f| (the masks summed), a few times fewer values.
-    f, inv = torch.unique(f.flatten(), return_inverse=True)
-    f = f[None]  # (1, R): a "grid" of the distinct |f|
-    wsum = f.new_zeros(f.shape).index_add_(-1, inv, wcol.expand(H, -1).flatten()[None])
-
-    def by_radius(Q, mean=True):  # (..., H, Wr) -> (..., 1, R)
-        out = Q.new_zeros(*Q.shape[:-2], *f.shape).index_add_(-1, inv, (Q * wcol if mean else Q).flatten(-2)[..., None, :])
-        return out / wsum if mean else out
-
-    rings, octaves = by_radius(rings, False), by_radius(octaves, False)
-
-    def radial(Q, masks):  # (B, 1, R) -> (B, n) mean power per mask
-        return torch.einsum("bhw,nhw->bn", Q, masks) / masks.sum((-2, -1))
-
-    def db(v):
-        return 10 * torch.log10(v.clamp_min(1e-30))
-
-    P = by_radius(P)
-    target, target_oct = db(radial(P, rings)), radial(P, octaves)
+    f, by_radius, radial, rings, target, P = _ring_setup(x, dev)
+    octaves = by_radius(_octave_masks((H, W), grid), False)
+    target_oct = radial(P, octaves)
     traces = (_level_densities(levels, (H, W), grid, trace=True) if densities is None
               else [d.sum(1) for d in densities])
     dens = [by_radius(d) for d in traces]
@@ -404,14 +386,116 @@ def fit_blend(levels, x: torch.Tensor, candidates=CROSSOVERS, calibrate: bool = 
         g = torch.zeros_like(gains)
         if calibrate:
             for _ in range(6):
-                g = g + db(target_oct) - db(radial(model * octave_gain(g, f, interp), octaves))
+                g = g + _db(target_oct) - _db(radial(model * octave_gain(g, f, interp), octaves))
             model = model * octave_gain(g, f, interp)
-        err = (db(radial(model, rings)) - target).pow(2).mean(-1).sqrt()
+        err = (_db(radial(model, rings)) - target).pow(2).mean(-1).sqrt()
         better = err < best - 1e-9
         best = torch.where(better, err, best)
         choice = torch.where(better, c, choice)
         gains = torch.where(better[:, None], g, gains)
     return choice, (gains if calibrate else None)
+
+
+def _db(v: torch.Tensor) -> torch.Tensor:
+    return 10 * torch.log10(v.clamp_min(1e-30))
+
+
+def _ring_setup(x: torch.Tensor, dev):
+    """The blend fits' ring machinery on ``x``'s half grid, by distinct ``|f|``.
+
+    Weights, gains and masks depend on the frequency only through ``|f|``: every power is first
+    averaged over the frequencies of one ``|f|`` (the masks summed), a few times fewer values.
+    Returns ``f (1, R)``, ``by_radius(Q (..., H, Wr), mean=True) -> (..., 1, R)``,
+    ``radial(Q (B, 1, R), masks) -> (B, n)`` (mean power per mask), the 16 rings of
+    :func:`torchbtf.metrics.power_spectrum_distance` by radius, the target ring powers [dB] of
+    ``x``'s periodic component summed over planes ``(B, nb)`` and that power by radius.
+    """
+    from .models.sar import _abs2
+    from .models.spectral import periodic_spectrum
+
+    H, W = x.shape[-2:]
+    Y = periodic_spectrum(x.to(dev))
+    Y[..., 0, 0] = 0  # the mean
+    P = _abs2(Y).sum(1) / (H * W)  # (B, H, Wr)
+    f = _radial_frequency((H, W), _grid((H, W), dev))
+    wcol = half_weights(W, dev)
+    rings = [((f > 0.5 * j / 16) & (f <= 0.5 * (j + 1) / 16)) for j in range(16)]
+    rings = torch.stack([m for m in rings if bool(m.any())]).to(torch.float64) * wcol  # (nb, H, Wr)
+    f, inv = torch.unique(f.flatten(), return_inverse=True)
+    f = f[None]  # (1, R): a "grid" of the distinct |f|
+    wsum = f.new_zeros(f.shape).index_add_(-1, inv, wcol.expand(H, -1).flatten()[None])
+
+    def by_radius(Q, mean=True):
+        out = Q.new_zeros(*Q.shape[:-2], *f.shape).index_add_(-1, inv, (Q * wcol if mean else Q).flatten(-2)[..., None, :])
+        return out / wsum if mean else out
+
+    def radial(Q, masks):
+        return torch.einsum("bhw,nhw->bn", Q, masks) / masks.sum((-2, -1))
+
+    rings = by_radius(rings, False)
+    P = by_radius(P)
+    return f, by_radius, radial, rings, _db(radial(P, rings)), P
+
+
+def fit_blend_scaled(levels, x: torch.Tensor, candidates=CROSSOVERS, densities: list[torch.Tensor] | None = None,
+                     min_spread: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per image: the crossover and the per-plane amplitudes (:func:`plane_scale`) that fit ``x``.
+
+    Every candidate's blended density is first given ``x``'s per-plane variance exactly (the
+    amplitudes of :func:`plane_scale`), then compared with ``x``'s periodic component over the
+    16 rings as :func:`fit_blend` does. Candidates whose density would put some plane's variance
+    in fewer than ``min_spread`` effective frequencies at ``x``'s size (``(Σ P)² / Σ P²``; default
+    :data:`torchbtf.models.sar.BAND_MIN_SPREAD`: each draw's std then scatters by about
+    ``1 / (2 sqrt(n))``) are taken only where none is spread enough, the most spread one.
+    The levels fit their own bands (the single SAR's band factor, the crop's Moisan spectrum as
+    its target), so no per-octave gains: measured on ``benchmarks/real_textures.py``, gains on
+    top of them made the medians worse (docs/real_textures.md).
+
+    Shape:
+        ``x (B, C, H, W)`` → crossover ``(B,)``, amplitudes ``(B, C)``.
+    """
+    from .models.sar import BAND_MIN_SPREAD
+
+    H, W = x.shape[-2:]
+    B = x.shape[0]
+    dev = levels[0].coef.device
+    min_spread = BAND_MIN_SPREAD if min_spread is None else float(min_spread)
+    grid = _grid((H, W), dev)
+    dens = _level_densities(levels, (H, W), grid, diagonal=True) if densities is None else densities
+    f, by_radius, radial, rings, target, _ = _ring_setup(x, dev)
+    # The weights depend on |f| only: every sum over the grid is one over the distinct |f| of
+    # per-|f| sums, formed once (the spread's Σ P² through the levels' pairwise products).
+    wcol = half_weights(W, dev).clone()
+    dc = torch.ones_like(dens[0][0, 0])
+    dc[0, 0] = 0  # (DC: the mean's)
+    sums = [by_radius(d * (wcol * dc), False) for d in dens]  # Σ w d_k per |f|: (B, C, 1, R)
+    means = [by_radius(d) for d in dens]
+    L = len(dens)
+    pairs = {(k, m): by_radius(dens[k] * dens[m] * (wcol * wcol * dc), False) for k in range(L) for m in range(k, L)}
+    var = x.to(torch.float64).to(dev).var((-2, -1), correction=0)  # (B, C)
+    best = torch.full((B,), math.inf, dtype=torch.float64, device=dev)
+    best_sp = torch.full((B,), -math.inf, dtype=torch.float64, device=dev)
+    choice = torch.zeros(B, dtype=torch.float64, device=dev)
+    scale = torch.ones(B, x.shape[1], dtype=torch.float64, device=dev)
+    for c in torch.as_tensor(candidates, dtype=torch.float64, device=dev):
+        rho = [r[:, None] for r in _weights(L, (H, W), c.expand(B), grid, f)]  # (B, 1, 1, R)
+        total = sum((r * sm).sum((-2, -1)) for r, sm in zip(rho, sums))  # Σ_t w D: (B, C)
+        square = sum((1 if k == m else 2) * (rho[k] * rho[m] * q).sum((-2, -1)) for (k, m), q in pairs.items())
+        implied = total / (H * W)
+        ok = (var > 0) & (implied > 0)
+        a = torch.where(ok, (var / implied.clamp_min(1e-300)).sqrt(), torch.ones_like(implied))
+        spread = (total ** 2 / square.clamp_min(1e-300)).where(ok, torch.full_like(implied, math.inf)).amin(1)
+        model = (sum(r * mn for r, mn in zip(rho, means)) * (a * a)[..., None, None]).sum(1)  # (B, 1, R)
+        err = (_db(radial(model, rings)) - target).pow(2).mean(-1).sqrt()
+        spread_enough = spread >= min_spread
+        # Spread enough beats not; then the smaller error (or, among the too concentrated, the more spread).
+        better = torch.where(spread_enough, (best_sp < min_spread) | (err < best - 1e-9),
+                             (best_sp < min_spread) & (spread > best_sp))
+        best = torch.where(better, err, best)
+        best_sp = torch.where(better, spread, best_sp)
+        choice = torch.where(better, c, choice)
+        scale = torch.where(better[:, None], a, scale)
+    return choice, scale
 
 
 def plane_scale(levels, x: torch.Tensor, crossover: torch.Tensor, gains: torch.Tensor | None,
@@ -543,15 +627,20 @@ class MultiscaleModel:
         Coherent mode: a level hands over to the next coarser one below this frequency of its
         own lattice (cycles per pixel, in [0, 0.25]; 0: the finest level alone). Default: chosen
         per image at fit time among :data:`CROSSOVERS` (:func:`fit_blend`).
-    calibrate : bool
-        Coherent mode: per-octave gains that give the synthesis the training image's power in
-        every octave (:func:`fit_blend`; one number per octave and image), then one amplitude per
-        plane that makes each plane's variance at the training size exactly the image's
-        (:func:`plane_scale`).
+    calibrate : bool or "octaves"
+        Coherent mode. ``True`` (default): one amplitude per plane that makes each plane's
+        variance at the training size exactly the image's, the crossover chosen with it
+        (:func:`fit_blend_scaled`). ``"octaves"``: first per-octave gains that give the synthesis
+        the training image's periodic power in every octave (:func:`fit_blend`; one number per
+        octave and image), then the amplitudes (:func:`plane_scale`): the default before the
+        levels fitted their own colour and Moisan band factors (worse on real textures with them,
+        docs/real_textures.md). ``False``: neither.
     **options
-        Passed to each level's estimator (support, method, stabilize, ...). SAR pyramids (coherent,
-        or ``levels > 1``): the levels fit per-component band gains (``band_form="gains"``, as
-        before the colour matrix factor: within 4 kB) unless told otherwise.
+        Passed to each level's estimator (support, method, stabilize, ...). Coherent SAR: the
+        finest level is fitted as the single SAR; the coarser ones take :data:`COARSE_OPTIONS`
+        (per-component band gains, one Moisan round, supports within 1000 B: the model within
+        4 kB) under these options. Independent SAR pyramids with ``levels > 1`` fit per-component
+        band gains (``band_form="gains"``) unless told otherwise.
 
     Shape:
         ``fit(x (B, C, H, W)) -> MultiscaleParams``; ``sample(params, (H, W)) -> (B, C, H, W)``.
@@ -581,14 +670,18 @@ class MultiscaleModel:
         self.factor = factor
         self.mode = mode
         self.crossover = None if crossover is None else float(crossover)
-        self.calibrate = bool(calibrate)
-        if factor == "sar" and (mode == "coherent" or levels > 1):  # (4 kB: the comment after CROSSOVERS)
+        if calibrate not in (True, False, "octaves"):
+            raise ValueError(f"calibrate must be True, False or 'octaves', got {calibrate!r}")
+        self.calibrate = calibrate
+        if factor == "sar" and mode == "independent" and levels > 1:  # (4 kB: the comment after CROSSOVERS)
             options = {"band_form": "gains", **options}
+        coarse = options
         if factor == "sar" and mode == "coherent":
-            # The levels' gains fitted to their crops' Moisan spectra made ms3 worse: median spec
-            # 1.21 / 1.24 / 2.40 / 1.56 → 1.25 / 1.36 / 2.64 / 1.59 dB (benchmarks/real_textures.py).
-            options = {"band_moisan": False, **options}
-        self.models: list[FactorModel] = [factor_model(factor, synthesizer_options, **options) for _ in range(levels)]
+            coarse = {**COARSE_OPTIONS, **options}
+            if "support" in options:
+                coarse.pop("support_bytes", None)
+        self.models: list[FactorModel] = [factor_model(factor, synthesizer_options, **(coarse if k else options))
+                                          for k in range(levels)]
         self.cache_size = int((synthesizer_options or {}).get("cache_size", 8))
         self._cache = FilterCache()
 
@@ -603,7 +696,10 @@ class MultiscaleModel:
         # plane scale their blend.
         H, W = x.shape[-2:]
         dens = _level_densities(levels, (H, W), _grid((H, W), levels[0].coef.device), diagonal=True)
-        c, g = fit_blend(levels, x, cands, self.calibrate, densities=dens)
+        if self.calibrate is True:
+            c, a = fit_blend_scaled(levels, x, cands, densities=dens)
+            return MultiscaleParams(levels, self.factor, self.mode, c, None, a)
+        c, g = fit_blend(levels, x, cands, bool(self.calibrate), densities=dens)
         a = plane_scale(levels, x, c, g, densities=dens) if self.calibrate else None
         return MultiscaleParams(levels, self.factor, self.mode, c, g, a)
 

@@ -121,6 +121,7 @@ BAND_SHARE_FALLBACK = (0.25, 0.0)
 # 16-draw std 0.42x, spread 1.0 against the crop's 46-70, spectrum distance 32.8 dB). A smooth
 # density's spread is about twice its periodogram's (whose powers are exponential), so 0.5 is a
 # model 4x more concentrated than the data (benchmarks/real_textures.py, docs/real_textures.md).
+# CAREstimator(stabilize=True) applies the same guard to the CAR's density.
 SPREAD_FRACTION = 0.5
 SPREAD_GRID = BAND_GRID  # the density's spread is measured on the band grid (scaled by the area)
 
@@ -1821,12 +1822,12 @@ class SAREstimator(nn.Module):
         Share of the crop's smooth-part variance (Moisan: what its periodic component lacks) that
         the band fit puts into the lowest ring; the calibration spreads the rest over every ring.
         Default ``BAND_SMOOTH_SHARE`` (0.5).
-    band_moisan : bool
+    band_moisan : bool or int
         For the per-component gains of a crop within the band grid: fit them so that the model's
         crops, not its density, have the crop's Moisan ring powers
-        (:func:`~torchbtf.models.spectral.moisan_crop_density`, ``MOISAN_ROUNDS`` rounds; a
-        blurred crop's Moisan spectrum is 2-4 dB above the material's at the highest rings).
-        Default True; the coherent multiscale levels set it False (measured worse there).
+        (:func:`~torchbtf.models.spectral.moisan_crop_density`, ``MOISAN_ROUNDS`` rounds, or this
+        many for an int; a blurred crop's Moisan spectrum is 2-4 dB above the material's at the
+        highest rings). Default True; the coherent multiscale model's coarser levels take 1 round.
     tol : float
         Validity tolerance on ``min_t |det Λ_t|``.
     max_iter : int
@@ -1851,7 +1852,7 @@ class SAREstimator(nn.Module):
                  correlation: str = "auto", max_variance_ratio: float = math.inf,
                  periodize: bool = True, calibrate: bool = True, noise_floor: float = 0.0,
                  support_bytes: int | None = DEFAULT_SUPPORT_BYTES, band_limit: bool = True,
-                 band_form: str = "matrix", band_smooth_share: float | None = None, band_moisan: bool = True):
+                 band_form: str = "matrix", band_smooth_share: float | None = None, band_moisan: bool | int = True):
         super().__init__()
         if method not in ("ls", "ml"):
             raise ValueError(f"method must be 'ls' or 'ml', got {method!r}")
@@ -1876,7 +1877,11 @@ class SAREstimator(nn.Module):
         if band_smooth_share is not None and not 0 <= float(band_smooth_share) <= 1:
             raise ValueError(f"band_smooth_share must be in [0, 1], got {band_smooth_share!r}")
         self.band_smooth_share = BAND_SMOOTH_SHARE if band_smooth_share is None else float(band_smooth_share)
-        self.band_moisan = bool(band_moisan)
+        if isinstance(band_moisan, bool):
+            band_moisan = MOISAN_ROUNDS if band_moisan else 0
+        if not isinstance(band_moisan, int) or band_moisan < 0:
+            raise ValueError(f"band_moisan must be a bool or a non-negative int (rounds), got {band_moisan!r}")
+        self.band_moisan = band_moisan
 
     def _support_for(self, C: int, x: torch.Tensor | None = None) -> Support:
         if self.support is None and x is not None and self.support_bytes:
@@ -1954,10 +1959,9 @@ class SAREstimator(nn.Module):
             def spread_ok(cb, s2, lo):
                 return (_spread(_inverse_power(cb, support, sgrid), s2, sgrid) >= lo).all(1)
 
-            if SPREAD_FRACTION > 0:
-                bad = bad | ~spread_ok(coef, sigma2, min_spread)
-            if bad.any():
-                idx = bad.nonzero().flatten()
+            concentrated = ~spread_ok(coef, sigma2, min_spread) if SPREAD_FRACTION > 0 else torch.zeros_like(bad)
+
+            def accept_for(idx):
                 sub = [(G[idx], h[idx], c0[idx]) for G, h, c0 in eqs]
 
                 def accept(c):
@@ -1969,7 +1973,20 @@ class SAREstimator(nn.Module):
                                    ).all(1)
                     return ok
 
-                shrink[idx] = region.shrink(coef[idx], tol=10 * self.tol, accept=accept,
+                return accept
+
+            # Fits in the component of 0 that fail only the spread: the whole segment 0 → coef is in
+            # the region, so only the spread is bisected (no path walk).
+            only = concentrated & ~bad & component
+            bad = bad | concentrated
+            if only.any():
+                idx = only.nonzero().flatten()
+                ok = accept_for(idx)
+                shrink[idx] = _shrink_each(lambda c, ok=ok: ok(c).to(torch.float64), len(idx), 0.5, 12, coef.device)
+            rest = bad & ~only
+            if rest.any():
+                idx = rest.nonzero().flatten()
+                shrink[idx] = region.shrink(coef[idx], tol=10 * self.tol, accept=accept_for(idx),
                                             accept_steps=None if guard else 12)
             if bad.any():
                 coef = coef * shrink[:, None]
@@ -2029,7 +2046,7 @@ class SAREstimator(nn.Module):
                 sigma2 = s2
                 g = fit_radial_gain(band_model(sigma2), bgrid, target=tg, start=g.reshape(B * C, -1)
                                     ).reshape(B, C, -1)
-            if getattr(self, "band_moisan", True) and bgrid == tuple(z.shape[-2:]) and MOISAN_ROUNDS:
+            if self.band_moisan and bgrid == tuple(z.shape[-2:]):
                 g = moisan_rounds(coef, sigma2, g, band_model, tg, rot is None)
             return g, _inverse_power(coef, support, grid, radial=g, radial_basis=rbasis,
                                      rotated=rot if grid == bgrid else None)
@@ -2048,7 +2065,7 @@ class SAREstimator(nn.Module):
             ff = _radial_freq((H2, W2), coef.device)
             ti, tw = _ring_index(_radial_freq(bgrid, coef.device), bgrid[1])
             t0, wt = tg
-            for _ in range(MOISAN_ROUNDS):
+            for _ in range(self.band_moisan):
                 Sf = base * radial_gain(g.reshape(B * C, -1), ff)
                 cov = torch.fft.irfft2(Sf, s=(H2, W2))[:, None, None]
                 Kc = moisan_crop_density(cov, *bgrid)[:, 0, 0, :, : bgrid[1] // 2 + 1].real
