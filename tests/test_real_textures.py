@@ -111,9 +111,35 @@ def test_a_shrink_to_the_region_edge_leaves_no_spectral_line(monkeypatch):
     assert float(p.shrink[0]) < 1
     assert float((n / sar._data_spread(z)).min()) > 0.25, n
     assert float((r - 1).abs().max()) < 0.1, r
-    monkeypatch.setattr(sar, "SPREAD_FRACTION", 0.0)  # the guard off: the line is back
+    monkeypatch.setattr(sar, "SPREAD_FRACTION", 0.0)  # the guards off: the line is back
+    monkeypatch.setattr(sar, "SHRINK_DET", 1e-6)
     r, p, n = fit_and_draw()
     assert float(n.max()) < 2 and float(r.min()) < 0.7, (n, r)
+
+
+def test_the_shrunk_fits_variance_does_not_depend_on_the_output_size(monkeypatch):
+    # chelsea jpeg at 192²: the LS fit leaves the stationary region; a shrink to |det Λ| = 1e-6 on
+    # the check grid left a zero of det Λ just off most grids' frequencies: the density's variance
+    # (exact on the calibration grid) was 1.24 / 9.3x the crop's at 192² / 384². The shrink stops
+    # at sar.SHRINK_DET = 1e-3 instead.
+    from torchbtf.models import sar
+    from torchbtf.models.spectral import half_weights
+
+    x = real_texture("chelsea", "jpeg", size=192)
+    target = (x - x.mean((-2, -1), keepdim=True)).pow(2).mean((-2, -1)).flatten()
+
+    def variance(p, n):
+        F = sar.sar_filter(p, (n, n), torch.complex128, 0.0)
+        P = (F.abs() ** 2).sum(2) * half_weights(n, F.device)
+        P[..., 0, 0] = 0
+        return P.sum((-2, -1)).flatten() / (n * n) / target
+
+    p = SAREstimator(stabilize=True)(x)
+    assert float(p.shrink[0]) < 1
+    for n in (192, 384):
+        assert float((variance(p, n) - 1).abs().max()) < 0.05, (n, variance(p, n))
+    monkeypatch.setattr(sar, "SHRINK_DET", 1e-6)
+    assert float(variance(SAREstimator(stabilize=True)(x), 384).max()) > 2
 
 
 def test_a_near_unit_root_car_fit_leaves_no_spectral_line(monkeypatch):

@@ -124,6 +124,14 @@ BAND_SHARE_FALLBACK = (0.25, 0.0)
 # CAREstimator(stabilize=True) applies the same guard to the CAR's density.
 SPREAD_FRACTION = 0.5
 SPREAD_GRID = BAND_GRID  # the density's spread is measured on the band grid (scaled by the area)
+# The stabilize shrink stops where min_t |det Λ_t| on the region's check grid is SHRINK_DET (not the
+# validity tolerance's 10 tol = 1e-6): at the edge a zero of det Λ sits just off the frequencies of
+# most grids, and the density's peak σ²/|det|² there made the variance depend on the output size
+# (chelsea jpeg 192²: 1.24 / 9.3 / 3.5x the crop's at 192² / 384² / 768²; with 1e-3 1.01-1.02x).
+# Median spectrum distance on the 8 real crops (4 versions, 192² / 96²): 0.69 / 0.96 / 1.50 / 0.92
+# -> 0.69 / 0.81 / 1.46 / 0.77 and 0.87 / 0.91 / 1.33 / 0.85 -> 0.87 / 0.89 / 1.34 / 0.85 dB (1e-2:
+# within 0.04 of 1e-3, shrinking further).
+SHRINK_DET = 1e-3
 
 
 # ---------------------------------------------------------------------------- params
@@ -1765,9 +1773,11 @@ class SAREstimator(nn.Module):
         degenerate (its implied variance exceeds ``max_variance_ratio`` times the sample
         variance: near-unit-root LS fits of smooth, non-periodic bands), shrink the coefficients
         just enough (bisection on the factor, recorded in ``params.shrink``) instead of raising.
-        Also shrunk: a fit whose density is concentrated in far fewer frequencies than the
-        periodic planes' periodogram (``SPREAD_FRACTION``: a spectral line at the region's edge,
-        where a band-limited crop has no power, would hold most of the variance).
+        The shrink stops at ``min |det Λ| = SHRINK_DET`` on that grid (a zero of det Λ just off
+        the output grid's frequencies would make the variance depend on the output size). Also
+        shrunk: a fit whose density is concentrated in far fewer frequencies than the periodic
+        planes' periodogram (``SPREAD_FRACTION``: a spectral line where a band-limited crop has
+        no power would hold most of the variance).
         The variance ratio is always reported in ``params.info["variance_ratio"]``.
     max_variance_ratio : float
         See ``stabilize``; default ``inf`` (no guard): with ``calibrate`` the variance is exact
@@ -1986,7 +1996,7 @@ class SAREstimator(nn.Module):
             rest = bad & ~only
             if rest.any():
                 idx = rest.nonzero().flatten()
-                shrink[idx] = region.shrink(coef[idx], tol=10 * self.tol, accept=accept_for(idx),
+                shrink[idx] = region.shrink(coef[idx], tol=max(10 * self.tol, SHRINK_DET), accept=accept_for(idx),
                                             accept_steps=None if guard else 12)
             if bad.any():
                 coef = coef * shrink[:, None]
