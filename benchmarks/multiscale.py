@@ -5,7 +5,8 @@
 Prints markdown tables:
 
 1. spectrum distance (``metrics.power_spectrum_distance``, dB) of ``levels=1`` (the plain
-   SAR), ``levels=1`` with the per-octave calibration alone (``mode="coherent"``), the coherent
+   SAR), ``levels=1`` with the coherent mode's calibration alone (``mode="coherent"``: the
+   exact per-plane scale; ``calibrate="octaves"`` adds the octave gains), the coherent
    blend without and with calibration, and the paper's independent Laplacian levels
    (``mode="independent"``) against each exemplar, mean ± standard error over draws, with the
    coherent (default) − levels 1 difference and its standard error;

@@ -344,7 +344,8 @@ def _before() -> list[str]:
 
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
-NOTES = (("Fourth round: the crop's Moisan spectrum as the band fits' target", DOCS / "real_textures_moisan.md"),
+NOTES = (("Fifth round: concentrated densities, and the coherent multiscale default", DOCS / "real_textures_spread.md"),
+         ("Fourth round: the crop's Moisan spectrum as the band fits' target", DOCS / "real_textures_moisan.md"),
          ("Third round: the SAR's colour matrix band factor", DOCS / "real_textures_colour_band.md"),
          ("Second round: CAR, GMRF, ms3, the references", DOCS / "real_textures_round2.md"),
          ("Band-limit factor (SAR)", DOCS / "real_textures_band_limit.md"))
@@ -360,6 +361,7 @@ def _notes() -> list[str]:
 
 
 def main(argv=None) -> None:
+    global SIZE
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="3 textures, native and upsample2, 2 seeds")
     ap.add_argument("--models", default=",".join(MODELS), help=f"comma list from {MODELS}")
@@ -369,27 +371,40 @@ def main(argv=None) -> None:
     ap.add_argument("--md", default=None)
     ap.add_argument("--png", default=None)
     ap.add_argument("--no-write", action="store_true")
+    ap.add_argument("--size", type=int, default=SIZE,
+                    help=f"crop size (default {SIZE}; at other sizes the textures whose two crops do not fit are "
+                         "skipped and nothing is written unless --md/--png are given)")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
+    SIZE = a.size
     models = [m for m in a.models.split(",") if m]
     if bad := [m for m in models if m not in MODELS]:
         ap.error(f"unknown models {bad}; choose from {MODELS}")
     texs = a.textures.split(",") if a.textures else (["brick", "coffee", "gravel"] if a.quick else list(REAL_TEXTURES))
     degs = a.degradations.split(",") if a.degradations else (["native", "upsample2"] if a.quick else list(DEGRADATIONS))
     seeds = a.seeds or (2 if a.quick else 4)
-    write = not a.no_write and not a.quick
+    write = not a.no_write and not a.quick and a.size == 96
     md = a.md or ("docs/real_textures.md" if write else None)
     png = a.png or ("docs/real_textures.png" if write else None)
 
     t0 = time.perf_counter()
-    results = [evaluate(n, d, models, seeds) for n in texs for d in degs]
+    results, skipped = [], []
+    for n in texs:
+        try:
+            results += [evaluate(n, d, models, seeds) for d in degs]
+        except ValueError as e:  # a crop that does not fit its source at this size
+            if "does not fit" not in str(e):
+                raise
+            skipped.append(n)
+    texs = [n for n in texs if n not in skipped]
     summary, cases = summarise(results, models, degs)
     timing = fit_time_256()
     wall = time.perf_counter() - t0
     text = "\n".join([
         "# Factor models on real textures (benchmarks/real_textures.py)", "",
         (f"{len(texs)} textures × {len(degs)} versions, {SIZE}² crops, {seeds} seeds; {machine()}; "
-         f"run took {wall:.0f} s (timings under the load of other processes: compare ratios)."), "",
+         f"run took {wall:.0f} s (timings under the load of other processes: compare ratios)."
+         + (f" Skipped (their crops do not fit at {SIZE}²): {', '.join(skipped)}." if skipped else "")), "",
         ("std ratio: per plane synthesis / exemplar std, mean of the seeds (range over all planes and "
          f"textures; a case is outside when any plane is), also over {STD_SEEDS} seeds. spec/W1/ΔE: medians "
          "over textures of the mean over seeds; spec⊂: spec of the central crop of a 4x larger synthesis (a "

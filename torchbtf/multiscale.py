@@ -63,16 +63,18 @@ MODES = ("coherent", "independent")
 CROSSOVERS = (0.0, 1 / 32, 1 / 16, 1 / 8, 1 / 4)
 # Coherent SAR pyramids: the finest level is the single SAR (its colour matrix band factor, the
 # crop's Moisan spectrum as the grey gains' target); the coarser levels (COARSE_OPTIONS) fit
-# per-component gains (240 B per colour level instead of the matrices' 612 B) with one Moisan
-# round on data-driven supports within 1000 B: a colour 3-level model within 4 kB (3991 B at most
-# on benchmarks/real_textures.py). Measured there (median spec dB, native / upsample2 / blur /
-# JPEG) and on the BTF whole fit (benchmarks/speed.py, factor models): 3 rounds 0.87 / 0.83 /
-# 1.25 / 1.00 but 2.7 s; 1 round 0.87 / 0.91 / 1.42 / 1.02, 2.2 s; none 0.95 / 0.91 / 1.47 / 0.87,
-# 2.0 s; matrices on every level with 500-B supports 0.87 / 0.83 / 1.29 / 0.88 but 3.8 s (the
-# 30-term supports' LS fits leave the stationary region: shrinks); the previous default (gains
-# and octave gains on every level) 1.21 / 1.24 / 2.40 / 1.51, 2.1 s (docs/real_textures.md).
+# per-component gains (268 B of params per colour level instead of the matrices' 640) with one
+# Moisan round, on data-driven supports within 800 B: a colour 3-level model is then within
+# 4 kB by construction (1300 + 640 + 2 x (800 + 268) + 16 = 4092 B; 3991 B at most measured on
+# benchmarks/real_textures.py at 96² and 192²). Measured there (median spec dB, native /
+# upsample2 / blur / JPEG) and on the BTF whole fit (benchmarks/speed.py, factor models), with
+# 1000-B supports: 3 rounds 0.87 / 0.83 / 1.25 / 1.00 but 2.7 s; 1 round 0.87 / 0.91 / 1.42 / 1.02,
+# 2.2 s (800 B: the same figures); none 0.95 / 0.91 / 1.47 / 0.87, 2.0 s; matrices on every level
+# with 500-B supports 0.87 / 0.83 / 1.29 / 0.88 but 3.8 s (the 30-term supports' LS fits leave
+# the stationary region: shrinks); the previous default (gains and octave gains on every level)
+# 1.21 / 1.24 / 2.40 / 1.51, 2.1 s (docs/real_textures.md).
 # Independent SAR pyramids with levels > 1 fit per-component band gains.
-COARSE_OPTIONS = {"band_form": "gains", "support_bytes": 1000, "band_moisan": 1}
+COARSE_OPTIONS = {"band_form": "gains", "support_bytes": 800, "band_moisan": 1}
 
 
 @dataclasses.dataclass(frozen=True)
@@ -638,7 +640,7 @@ class MultiscaleModel:
     **options
         Passed to each level's estimator (support, method, stabilize, ...). Coherent SAR: the
         finest level is fitted as the single SAR; the coarser ones take :data:`COARSE_OPTIONS`
-        (per-component band gains, one Moisan round, supports within 1000 B: the model within
+        (per-component band gains, one Moisan round, supports within 800 B: the model within
         4 kB) under these options. Independent SAR pyramids with ``levels > 1`` fit per-component
         band gains (``band_form="gains"``) unless told otherwise.
 
