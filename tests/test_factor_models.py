@@ -188,3 +188,29 @@ def test_band_fit_matches_a_blurred_crops_moisan_spectrum(monkeypatch):
         K = moisan_crop_density(cov, 64, 64)[:, 0, 0, :, :33].real
         gaps[rounds] = (10 * torch.log10(sar._ring_means(K, ti, tw)[0] / target)).abs()[0, 8:16]
     assert float(gaps[0].max()) > 1.5 and float(gaps[3].max()) < 0.5 * float(gaps[0].max())
+
+
+def test_gmrf_colour_band_fit_matches_a_blurred_crops_moisan_spectrum(monkeypatch):
+    # A colour blurred crop (gmrf.COLOUR_MOISAN): the central crops of a 4x larger synthesis have
+    # the crop's Moisan ring powers at the high rings, per colour plane (mean gap 0.66 dB over
+    # rings 8-16, 16 draws); with the factor fitted to the Moisan spectrum itself, 2.7 dB above.
+    from torchbtf.models import gmrf, sar
+    from torchbtf.models.spectral import periodic_component
+    from torchbtf.textures import real_texture
+
+    x = real_texture("immunohistochemistry", "blur", 64, crop=0, dtype=torch.float64)
+    ti, tw = sar._ring_index(sar._radial_freq((64, 64), x.device), 64)
+
+    def rings(z):
+        P = torch.fft.rfft2(periodic_component(z - z.mean((-2, -1), keepdim=True))).abs() ** 2 / 64 ** 2
+        return sar._ring_means(P.reshape(-1, 64, 33), ti, tw)[0].reshape(*P.shape[:2], -1)
+
+    target = rings(x)
+    gaps = {}
+    for on in (False, True):
+        monkeypatch.setattr(gmrf, "COLOUR_MOISAN", on)
+        p = gmrf.GMRFEstimator(stabilize=True)(x)
+        ys = torch.cat([gmrf.GMRFSynthesizer()(p, (256, 256), generator=torch.Generator().manual_seed(s))
+                        [..., 96:160, 96:160] for s in range(16)])
+        gaps[on] = (10 * torch.log10(rings(ys).mean(0, keepdim=True) / target)).abs()[0, :, 8:16]
+    assert float(gaps[False].mean()) > 1.5 and float(gaps[True].mean()) < 0.4 * float(gaps[False].mean()), gaps

@@ -57,6 +57,8 @@ __all__ = [
 ]
 
 DEFAULT_TOL = 1e-4
+# The colour crops' band fit targets their Moisan spectrum too (_fit_band; measured there).
+COLOUR_MOISAN = True
 CHECK_GRID = (128, 128)
 
 
@@ -387,7 +389,9 @@ class GMRFEstimator(nn.Module):
         components (:func:`torchbtf.models.spectral.fit_colour_band`, as the CAR's), before the
         variance calibration. A 3-neighbour GMRF's density is nearly flat; a blurred or
         upsampled image loses 30-90 dB towards Nyquist (measured without it: 7-21 dB median
-        spectrum distance, docs/real_textures.md).
+        spectrum distance, docs/real_textures.md). For crops within the 96² band grid the fit
+        targets the crop's Moisan spectrum (the model's crops have it, not its density:
+        :func:`torchbtf.models.spectral.moisan_crop_density`), grey and colour.
 
     Shape:
         ``forward(x)``: ``x (B, C, H, W)`` → :class:`GMRFParams` batched over B, in x's dtype.
@@ -487,9 +491,12 @@ def _fit_band(raw: torch.Tensor, coef: torch.Tensor, sigma2: torch.Tensor, suppo
         den = gmrf_denominator(coef, support, size)
         return torch.diag_embed((sigma2.to(torch.float64)[..., None, None] / den).sqrt().permute(0, 2, 3, 1))
 
-    # One plane: the crop's Moisan spectrum as the target (spectral.moisan_crop_density), as the
-    # SAR's gains; colour crops: not (sar.COLOUR_MOISAN).
-    fine = filt((2 * H, 2 * W)).to(torch.complex128) if raw.shape[1] == 1 and bgrid == (H, W) else None
+    # The crop's Moisan spectrum as the target (spectral.moisan_crop_density), grey and colour
+    # crops within the band grid (unlike the SAR's colour matrices, sar.COLOUR_MOISAN). Colour
+    # too, measured on benchmarks/real_textures.py: median spec 0.80 / 1.05 / 1.24 / 0.81 ->
+    # 0.81 / 0.99 / 1.12 / 0.81 dB, spec⊂ blur 0.99 -> 0.62; held out 2.69 / 2.48 / 2.38 / 2.41 ->
+    # 2.84 / 2.41 / 2.33 / 2.43 (the colour crops: 8 of 16 better, 7 worse); fit at 96² 33 -> 84 ms.
+    fine = filt((2 * H, 2 * W)).to(torch.complex128) if bgrid == (H, W) and (raw.shape[1] == 1 or COLOUR_MOISAN) else None
     return fit_colour_band(raw, filt(bgrid).to(torch.complex128), fine=fine)
 
 

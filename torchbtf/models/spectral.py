@@ -351,13 +351,20 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
             cov = torch.fft.irfft2(Sf.permute(0, 3, 4, 1, 2), s=(2 * H, 2 * W))  # c_ij(Δ), (B, C, C, 2H, 2W)
             Kc = moisan_crop_density(cov, H, W)[..., : W // 2 + 1].permute(0, 3, 4, 1, 2)
             Sk, Kk = ring_real(Sf[:, ::2, ::2]), ring_real(Kc)  # the crop's own frequencies
+            # Rings with no frequency (small crops) or a non-finite gap keep their target (identity
+            # stand-ins there, so that the eigen-decompositions stay defined).
+            eye = torch.eye(C, dtype=T0.dtype, device=T0.device).expand_as(T0)
+            use = valid[None] & torch.isfinite(Sk).all(-1).all(-1) & torch.isfinite(Kk).all(-1).all(-1)
+            use = use & (torch.linalg.eigvalsh(torch.where(use[..., None, None], Kk, eye))[..., 0] > 0)
+            Kk, Sk = torch.where(use[..., None, None], Kk, eye), torch.where(use[..., None, None], Sk, eye)
             Ta = Sk + T0 - Kk
             Ta = 0.5 * (Ta + Ta.transpose(-1, -2))
             Kh, Ki = _sym_sqrt(Kk, both=True)
-            X = Ki @ _sym_sqrt(Kh @ T0 @ Kh) @ Ki
+            X = Ki @ _sym_sqrt(Kh @ torch.where(use[..., None, None], T0, eye) @ Kh) @ Ki
             Tm = X @ Sk @ X
-            pd = torch.linalg.eigvalsh(Ta)[..., 0] > 1e-3 * torch.linalg.eigvalsh(Tm)[..., -1]
-            T = torch.where((pd & valid[None])[..., None, None], Ta, torch.where(valid[None, :, None, None], Tm, T0))
+            pd = torch.linalg.eigvalsh(torch.where(use[..., None, None], Ta, eye))[..., 0] > \
+                1e-3 * torch.linalg.eigvalsh(torch.where(use[..., None, None], Tm, eye))[..., -1]
+            T = torch.where((pd & use)[..., None, None], Ta, torch.where(use[..., None, None], Tm, T0))
             Rt = fixed_point(Rt, T)
     if not bool(valid.all()):  # rings with no frequency (small images): the nearest fitted node's
         k = torch.arange(K, device=Rt.device)
