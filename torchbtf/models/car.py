@@ -820,8 +820,10 @@ def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, c
         raw = torch.einsum("bck,bchw->bkhw", basis.to(torch.float64), raw)
     _, inv = _det_inv(car_transfer(coef, support, (min(H, BAND_GRID), min(W, BAND_GRID)), half=True))
     # Not the crop's Moisan spectrum as the target (spectral.moisan_crop_density), unlike the SAR's
-    # and GMRF's grey fits: measured on benchmarks/real_textures.py (grey crops, 3 rounds) it
-    # helped blur (median 1.66 → 1.38 dB) but broke the native brick (0.98 → 2.14 dB).
+    # grey and the GMRF's fits: measured on benchmarks/real_textures.py (grey crops, 3 rounds) it
+    # helped blur (median 1.66 → 1.38 dB) but broke the native brick (0.98 → 2.14 dB); on the
+    # colour crops only, medians 0.95 / 1.15 / 1.71 / 0.95 → 0.95 / 1.08 / 1.37 / 0.95 dB (spec⊂
+    # blur 1.76 → 1.64) but held out native 2.61 → 2.77, JPEG 2.22 → 2.27, and twice the fit time.
     return fit_colour_band(raw, inv @ torch.linalg.cholesky(cov.to(torch.float64)).to(inv.dtype)[:, None, None])
 
 
