@@ -57,7 +57,6 @@ seeds) writes nothing unless ``--md``/``--png`` are given.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import statistics
 import sys
@@ -74,6 +73,7 @@ import torchbtf
 from torchbtf import metrics
 from torchbtf.io import atomic_path
 from torchbtf.metrics import _periodic_component
+from torchbtf.models.base import state_nbytes
 from torchbtf.textures import DEGRADATIONS, REAL_TEXTURES, real_texture
 
 MODELS = ("sar", "ms3", "car", "gmrf")
@@ -139,24 +139,6 @@ class Model:
 
         return bool(car_synthesis_method(p.coef.to(torch.float64), p.support).all())
 
-    @staticmethod
-    def nbytes(p) -> int:
-        tensors, meta = p.to_state()
-        n = sum(t.numel() * 4 for k, t in tensors.items())
-        return n + len(json.dumps(_supports(meta), sort_keys=True))
-
-
-def _supports(meta) -> list:
-    if isinstance(meta, dict):
-        out = [v for k, v in meta.items() if k == "support"]
-        for k, v in meta.items():
-            if k != "support":
-                out += _supports(v)
-        return out
-    if isinstance(meta, list):
-        return [s for v in meta for s in _supports(v)]
-    return []
-
 
 def _metrics(a: torch.Tensor, b: torch.Tensor) -> dict[str, float]:
     d = metrics.texture_distance(a.clamp(0, 1), b)
@@ -212,7 +194,7 @@ def evaluate(name: str, deg: str, models: list[str], seeds: int) -> dict:
         r["spec_own"] = statistics.fmean(_spec_own(y, px, per) for y in ys)
         ratio = (torch.stack([_stds(y) for y in ys]).mean(0) / sx).tolist()
         ratio32 = (torch.stack([_stds(y) for y in many]).mean(0) / sx).tolist()
-        r.update(std_ratio=ratio, std_ratio32=ratio32, bytes=Model.nbytes(p), fit_ms=1e3 * t_fit, img=ys[0])
+        r.update(std_ratio=ratio, std_ratio32=ratio32, bytes=state_nbytes(p), fit_ms=1e3 * t_fit, img=ys[0])
         out[mname] = r
     return out
 

@@ -341,21 +341,13 @@ def test_crossover_choice_avoids_variance_in_a_handful_of_frequencies():
 
 
 def test_a_colour_three_level_model_stays_within_4_kb():
-    # float32 params plus the supports' JSON (as benchmarks/real_textures.py counts them): the
+    # float32 params plus the supports' JSON (models.base.state_nbytes, as benchmarks/real_textures.py): the
     # coarser levels' supports within multiscale.COARSE_OPTIONS' 800 B bound a colour model to
     # 4092 B; this crop's is 3991 B, the largest measured (benchmarks/real_textures.py, 96² and 192²).
-    import json
-
+    from torchbtf.models.base import state_nbytes
     from torchbtf.textures import real_texture
-
-    def supports(meta):
-        if isinstance(meta, dict):
-            return [v for k, v in meta.items() if k == "support"] + [
-                s for k, v in meta.items() if k != "support" for s in supports(v)]
-        return [s for v in meta for s in supports(v)] if isinstance(meta, list) else []
 
     x = real_texture("hubble_deep_field", "jpeg", 96, dtype=torch.float32)
     p = MultiscaleModel(levels=3, stabilize=True).fit(x)
-    tensors, meta = p.to_state()
-    n = sum(4 * t.numel() for t in tensors.values()) + len(json.dumps(supports(meta), sort_keys=True))
+    n = state_nbytes(p)
     assert 3900 < n <= 4096, n  # (3900: the crop still takes the largest supports)

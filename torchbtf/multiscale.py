@@ -484,8 +484,7 @@ def fit_blend_scaled(levels, x: torch.Tensor, candidates=CROSSOVERS, densities: 
         total = sum((r * sm).sum((-2, -1)) for r, sm in zip(rho, sums))  # Σ_t w D: (B, C)
         square = sum((1 if k == m else 2) * (rho[k] * rho[m] * q).sum((-2, -1)) for (k, m), q in pairs.items())
         implied = total / (H * W)
-        ok = (var > 0) & (implied > 0)
-        a = torch.where(ok, (var / implied.clamp_min(1e-300)).sqrt(), torch.ones_like(implied))
+        a, ok = _amplitudes(var, implied)
         spread = (total ** 2 / square.clamp_min(1e-300)).where(ok, torch.full_like(implied, math.inf)).amin(1)
         model = (sum(r * mn for r, mn in zip(rho, means)) * (a * a)[..., None, None]).sum(1)  # (B, 1, R)
         err = (_db(radial(model, rings)) - target).pow(2).mean(-1).sqrt()
@@ -521,9 +520,13 @@ def plane_scale(levels, x: torch.Tensor, crossover: torch.Tensor, gains: torch.T
     d = d * wcol
     d[..., 0, 0] = 0
     implied = d.sum((-2, -1)) / (H * W)
-    target = x.to(torch.float64).to(d.device).var((-2, -1), correction=0)
+    return _amplitudes(x.to(torch.float64).to(d.device).var((-2, -1), correction=0), implied)[0]
+
+
+def _amplitudes(target: torch.Tensor, implied: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-plane amplitudes ``sqrt(target / implied)`` (1 where either is 0) and where they apply, ``(B, C)``."""
     ok = (target > 0) & (implied > 0)
-    return torch.where(ok, (target / implied.clamp_min(1e-300)).sqrt(), torch.ones_like(implied))
+    return torch.where(ok, (target / implied.clamp_min(1e-300)).sqrt(), torch.ones_like(implied)), ok
 
 
 def select_crossover(levels, x: torch.Tensor, candidates=CROSSOVERS) -> torch.Tensor:

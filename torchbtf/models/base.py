@@ -36,6 +36,7 @@ __all__ = [
     "params_from_state",
     "register",
     "shrink_to_valid",
+    "state_nbytes",
 ]
 
 
@@ -213,6 +214,24 @@ def params_from_state(tensors: dict[str, torch.Tensor], meta: dict[str, Any], pr
     if name not in _REGISTRY:
         raise ValueError(f"unknown factor model {name!r} in saved params; known: {available_models()}")
     return _REGISTRY[name][2].from_state(tensors, meta, prefix)
+
+
+def state_nbytes(params) -> int:
+    """Bytes of a model as stored: its float32 parameter tensors plus the JSON of its supports.
+
+    ``params``: anything with ``to_state()`` (factor params, :class:`~torchbtf.MultiscaleParams`);
+    the supports are every ``"support"`` entry of the state's metadata, at any depth. The size
+    the issue's 4 kB budget and ``benchmarks/real_textures.py`` count.
+    """
+    tensors, meta = params.to_state()
+
+    def supports(m):
+        if isinstance(m, dict):
+            return [v for k, v in m.items() if k == "support"] + [s for k, v in m.items() if k != "support"
+                                                                  for s in supports(v)]
+        return [s for v in m for s in supports(v)] if isinstance(m, list) else []
+
+    return sum(4 * t.numel() for t in tensors.values()) + len(json.dumps(supports(meta), sort_keys=True))
 
 
 class FactorModel:

@@ -726,13 +726,9 @@ class CAREstimator(nn.Module):
         from . import sar
 
         min_spread = None
+        concentrated = torch.zeros_like(bad)
         if self.stabilize and sar.SPREAD_FRACTION > 0:
-            sgrid = (min(x.shape[-2], sar.SPREAD_GRID), min(x.shape[-1], sar.SPREAD_GRID))
-            raw = x.to(torch.float64) - mean.to(torch.float64)[..., None, None]
-            if basis is not None:  # pca2d: the model's planes are the KL components
-                raw = torch.einsum("bck,bchw->bkhw", basis.to(torch.float64), raw)
-            min_spread = (sar.SPREAD_FRACTION * sar._data_spread(periodic_component(raw))
-                          * (sgrid[0] * sgrid[1]) / (x.shape[-2] * x.shape[-1]))
+            sgrid, min_spread = sar.spread_floor(periodic_component(_model_planes(x, basis)))
 
             def spread_ratio(cb, j):  # worst plane's spread over its floor, with Σ̂ the residual's of cb
                 cv = _lambda(fit["V"][j], cb, support) / fit["beta"]
@@ -742,7 +738,8 @@ class CAREstimator(nn.Module):
 
             ok = (~bad).nonzero().flatten()
             if len(ok):
-                bad[ok] = spread_ratio(coef[ok], ok) < 1
+                concentrated[ok] = spread_ratio(coef[ok], ok) < 1
+        region_bad, bad = bad, bad | concentrated
         if bad.any():
             if not self.stabilize:
                 b = int(bad.nonzero()[0])
@@ -754,8 +751,9 @@ class CAREstimator(nn.Module):
                 raise UnstableModelError(f"fitted CAR model of image {b} is unstable: {what}; "
                                          "pass stabilize=True to shrink the coefficients")
             idx = bad.nonzero().flatten()
-            shrink[idx] = region.shrink(coef[idx], tol=10 * self.tol, steps=24,
-                                        accept=_recursion_ok(coef[idx], support))
+            rb = region_bad.nonzero().flatten()  # (the others are in the region: only the spread binds)
+            if len(rb):
+                shrink[rb] = region.shrink(coef[rb], tol=10 * self.tol, steps=24, accept=_recursion_ok(coef[rb], support))
             if min_spread is not None:  # below that, the spread guard's factor (bisected to 2^-12, as SAR's)
                 j = idx[spread_ratio(coef[idx] * shrink[idx, None], idx) < 1]
                 if len(j):
@@ -808,6 +806,14 @@ class CAREstimator(nn.Module):
         return f"spectral={self.spectral!r}, stabilize={self.stabilize}, tol={self.tol:g}, support={self.support!r}"
 
 
+def _model_planes(x: torch.Tensor, basis: torch.Tensor | None) -> torch.Tensor:
+    """The zero-mean planes the CAR models, float64: colour planes (``3d``) or KL components (``pca2d``)."""
+    raw = x.to(torch.float64) - x.to(torch.float64).mean((-2, -1), keepdim=True)
+    if basis is not None:
+        raw = torch.einsum("bck,bchw->bkhw", basis.to(torch.float64), raw)
+    return raw
+
+
 def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, coef: torch.Tensor,
               cov: torch.Tensor, support: Support) -> torch.Tensor:
     """The CAR's colour band-limit factor (:func:`fit_colour_band`) ``(B, K, C, C)``, on the colour
@@ -815,9 +821,7 @@ def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, c
     from .sar import BAND_GRID
 
     H, W = x.shape[-2:]
-    raw = x.to(torch.float64) - x.to(torch.float64).mean((-2, -1), keepdim=True)
-    if basis is not None:  # pca2d: the model's planes are the KL components
-        raw = torch.einsum("bck,bchw->bkhw", basis.to(torch.float64), raw)
+    raw = _model_planes(x, basis)
     _, inv = _det_inv(car_transfer(coef, support, (min(H, BAND_GRID), min(W, BAND_GRID)), half=True))
     # Not the crop's Moisan spectrum as the target (spectral.moisan_crop_density), unlike the SAR's
     # grey and the GMRF's fits: measured on benchmarks/real_textures.py (grey crops, 3 rounds) it

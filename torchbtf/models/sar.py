@@ -1957,19 +1957,26 @@ class SAREstimator(nn.Module):
                 "pass stabilize=True to shrink the coefficients")
         guard = math.isfinite(self.max_variance_ratio)
         ratio = _variance_ratio(coef, sigma2, support, grid, sample_var) if guard or not self.calibrate else None
+        band = self.band_limit and min(z.shape[-2:]) >= 16
+        # Colour planes coupled by the filter: a C × C matrix per ring (the planes' coherence too).
+        colour = band and z.shape[1] > 1 and not _is_diagonal(support) and self.band_form == "matrix"
+        bgrid = (min(grid[0], BAND_GRID), min(grid[1], BAND_GRID))  # ring powers: a coarse grid does
+        inv_band = None  # Λ^{-1} on bgrid, where already computed for these coefficients
         if self.stabilize:
             bad = ~inside
             if guard:
                 bad = bad | (ratio > self.max_variance_ratio).any(1)
             # The density's concentration against the data's (SPREAD_FRACTION; bisected to 2^-12).
-            sgrid = (min(grid[0], SPREAD_GRID), min(grid[1], SPREAD_GRID))
-            min_spread = (SPREAD_FRACTION * _data_spread(z) * (sgrid[0] * sgrid[1]) / (z.shape[-2] * z.shape[-1])
-                          if SPREAD_FRACTION > 0 else None)
+            sgrid, min_spread = spread_floor(z) if SPREAD_FRACTION > 0 else (None, None)
 
-            def spread_ok(cb, s2, lo):
-                return (_spread(_inverse_power(cb, support, sgrid), s2, sgrid) >= lo).all(1)
+            def spread_ok(cb, s2, lo, power=None):
+                return (_spread(_inverse_power(cb, support, sgrid) if power is None else power, s2, sgrid) >= lo).all(1)
 
-            concentrated = ~spread_ok(coef, sigma2, min_spread) if SPREAD_FRACTION > 0 else torch.zeros_like(bad)
+            concentrated = torch.zeros_like(bad)
+            if SPREAD_FRACTION > 0:
+                if colour and sgrid == bgrid:  # Λ^{-1} on the band grid: the colour band fit's too
+                    inv_band = _rotated_inverse(coef, support, bgrid)[0]
+                concentrated = ~spread_ok(coef, sigma2, min_spread, None if inv_band is None else _abs2(inv_band))
 
             def accept_for(idx):
                 sub = [(G[idx], h[idx], c0[idx]) for G, h, c0 in eqs]
@@ -2000,6 +2007,7 @@ class SAREstimator(nn.Module):
                                             accept_steps=None if guard else 12)
             if bad.any():
                 coef = coef * shrink[:, None]
+                inv_band = None  # (of the coefficients before the shrink)
                 # σ̂ must be the residual variance of the shrunk coefficients.
                 sigma2 = _residual_variance(coef, eqs, slices)
                 if ratio is not None:
@@ -2011,17 +2019,12 @@ class SAREstimator(nn.Module):
         info = dict(fit.get("info") or {})
         info["stationary_component"] = [bool(v) for v in component]
         radial = rbasis = power = None
-        band = self.band_limit and min(z.shape[-2:]) >= 16
         B, C = z.shape[:2]
-        # Colour planes coupled by the filter: a C × C matrix per ring (the planes' coherence too).
-        colour = band and C > 1 and not _is_diagonal(support) and self.band_form == "matrix"
         if band and C > 1 and not _is_diagonal(support) and not colour:
             rbasis = kl_basis(z)[1]  # colour components (luminance, chroma): their own band limits
 
         def comps(v):
             return v if rbasis is None else torch.einsum("bki,bkhw->bihw", rbasis, v)
-
-        bgrid = (min(grid[0], BAND_GRID), min(grid[1], BAND_GRID))  # ring powers: a coarse grid does
 
         ring_target: list = []  # of the training planes: the same for every call
 
@@ -2088,7 +2091,7 @@ class SAREstimator(nn.Module):
 
         def fit_colour(coef, sigma2, share, i=slice(None)):
             # Ring cross-spectra of M Λ^{-1} Σ^{1/2} matched to the periodic planes' (spectral.fit_colour_band).
-            inv = _rotated_inverse(coef[i], support, bgrid)[0]
+            inv = _rotated_inverse(coef[i], support, bgrid)[0] if inv_band is None else inv_band[i]
             sq = sigma2[i].to(torch.float64).sqrt()[:, None, :, None, None]
             fine = None
             if COLOUR_MOISAN and bgrid == tuple(z.shape[-2:]):  # (spectral.moisan_crop_density)
@@ -2188,26 +2191,39 @@ class SAREstimator(nn.Module):
         return f"method={self.method!r}, spectral={self.spectral!r}, support={self.support!r}"
 
 
-def _data_spread(z: torch.Tensor) -> torch.Tensor:
-    """Effective number of half-plane frequencies ``(Σ P)² / Σ P²`` of each plane's periodogram, ``(B, C)``.
+def _effective_frequencies(P: torch.Tensor, W: int) -> torch.Tensor:
+    """``(Σ P)² / Σ P²`` of half-grid powers ``P (B, C, H, W // 2 + 1)`` of a ``W``-wide lattice, ``(B, C)``.
 
-    ``z (B, C, H, W)``: zero-mean (periodic) planes; DC excluded, conjugate twins once with
-    their weight (as :func:`_spread`).
+    DC excluded, conjugate twins counted once with their weight.
     """
-    P = _abs2(torch.fft.rfft2(z.to(torch.float64))) * _half_weights(z.shape[-1], z.device)
+    P = P * _half_weights(W, P.device)
     P[..., 0, 0] = 0
     return P.sum((-2, -1)) ** 2 / (P * P).sum((-2, -1)).clamp_min(1e-300)
+
+
+def _data_spread(z: torch.Tensor) -> torch.Tensor:
+    """Effective number of half-plane frequencies of each plane's periodogram, ``(B, C)``
+    (:func:`_effective_frequencies`); ``z (B, C, H, W)``: zero-mean (periodic) planes."""
+    return _effective_frequencies(_abs2(torch.fft.rfft2(z.to(torch.float64))), z.shape[-1])
+
+
+def spread_floor(z: torch.Tensor) -> tuple[tuple[int, int], torch.Tensor]:
+    """The stabilize spread guard's grid and floor for the planes ``z`` (zero-mean, periodic).
+
+    A density's spread on the returned grid (``SPREAD_GRID``, capped by ``z``'s size) must be at
+    least the floor ``(B, C)``: ``SPREAD_FRACTION`` of the planes' periodogram spread, scaled by the
+    two lattices' areas. Shared by the SAR and the CAR estimators.
+    """
+    H, W = z.shape[-2:]
+    sgrid = (min(H, SPREAD_GRID), min(W, SPREAD_GRID))
+    return sgrid, SPREAD_FRACTION * _data_spread(z) * (sgrid[0] * sgrid[1]) / (H * W)
 
 
 def _spread(power: torch.Tensor, sigma2: torch.Tensor, size) -> torch.Tensor:
-    """Effective number of half-plane frequencies ``(Σ P)² / Σ P²`` of each plane's density ``(B, C)``.
-
-    ``P_i = Σ_j power_ij σ_j`` (DC excluded, conjugate twins counted once with their weight);
-    ``power``: :func:`_inverse_power` on the rfft half grid of ``size``.
-    """
-    P = torch.einsum("bijhw,bj->bihw", power, sigma2.to(torch.float64)) * _half_weights(size[1], power.device)
-    P[..., 0, 0] = 0
-    return P.sum((-2, -1)) ** 2 / (P * P).sum((-2, -1)).clamp_min(1e-300)
+    """Effective number of half-plane frequencies (:func:`_effective_frequencies`) of each plane's
+    density ``P_i = Σ_j power_ij σ_j``, ``(B, C)``; ``power``: :func:`_inverse_power` on the rfft
+    half grid of ``size``."""
+    return _effective_frequencies(torch.einsum("bijhw,bj->bihw", power, sigma2.to(torch.float64)), size[1])
 
 
 def _shrink_each(measure, n: int, tol: float, steps: int, device=None) -> torch.Tensor:

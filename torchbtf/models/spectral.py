@@ -356,15 +356,15 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
             eye = torch.eye(C, dtype=T0.dtype, device=T0.device).expand_as(T0)
             use = valid[None] & torch.isfinite(Sk).all(-1).all(-1) & torch.isfinite(Kk).all(-1).all(-1)
             use = use & (torch.linalg.eigvalsh(torch.where(use[..., None, None], Kk, eye))[..., 0] > 0)
-            Kk, Sk = torch.where(use[..., None, None], Kk, eye), torch.where(use[..., None, None], Sk, eye)
-            Ta = Sk + T0 - Kk
+            m = use[..., None, None]
+            Kk, Sk, Tu = torch.where(m, Kk, eye), torch.where(m, Sk, eye), torch.where(m, T0, eye)
+            Ta = Sk + Tu - Kk  # (identity where not used, as the two below)
             Ta = 0.5 * (Ta + Ta.transpose(-1, -2))
             Kh, Ki = _sym_sqrt(Kk, both=True)
-            X = Ki @ _sym_sqrt(Kh @ torch.where(use[..., None, None], T0, eye) @ Kh) @ Ki
+            X = Ki @ _sym_sqrt(Kh @ Tu @ Kh) @ Ki
             Tm = X @ Sk @ X
-            pd = torch.linalg.eigvalsh(torch.where(use[..., None, None], Ta, eye))[..., 0] > \
-                1e-3 * torch.linalg.eigvalsh(torch.where(use[..., None, None], Tm, eye))[..., -1]
-            T = torch.where((pd & use)[..., None, None], Ta, torch.where(use[..., None, None], Tm, T0))
+            pd = torch.linalg.eigvalsh(Ta)[..., 0] > 1e-3 * torch.linalg.eigvalsh(Tm)[..., -1]
+            T = torch.where((pd & use)[..., None, None], Ta, torch.where(m, Tm, T0))
             Rt = fixed_point(Rt, T)
     if not bool(valid.all()):  # rings with no frequency (small images): the nearest fitted node's
         k = torch.arange(K, device=Rt.device)
