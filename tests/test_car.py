@@ -315,6 +315,30 @@ def test_band_limited_crops_synthesize_with_calibrated_variance():
         torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=0.05, rtol=0)
 
 
+def test_calibration_targets_the_whole_crops_variance_and_phase_draws_have_it_exactly():
+    """The variance target is the crop's sample variance over every pixel. It was the Gram
+    matrix's interior (the pixels whose causal neighbourhood is inside the crop): on a blurred
+    64² brick crop that interior has 0.88x the crop's variance, and every draw had 0.94x its std.
+    A spectral draw of random-phase noise (the default) has the calibrated variance in every
+    draw; Gaussian draws scatter around it."""
+    from torchbtf.models.car import car_gram, car_synthesis_method
+    from torchbtf.textures import real_texture
+
+    x = real_texture("brick", "blur", 64, dtype=F64)
+    p = CAREstimator(stabilize=True)(x)
+    assert bool(car_synthesis_method(p.coef, p.support).all())
+    G, n = car_gram(x, p.support, p.mean, p.basis)
+    assert float(G[0, 0, 0] / n / x.var(unbiased=False)) < 0.9  # the interior's: not the crop's
+    ys = torch.cat([CARSynthesizer()(p, (64, 64), generator=_gen(s)) for s in range(4)])
+    ratio = ys.std((-2, -1)) / x.std((-2, -1))
+    torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=1e-6, rtol=0)
+    yg = torch.cat([CARSynthesizer(noise_kind="gaussian")(p, (64, 64), generator=_gen(s)) for s in range(16)])
+    rg = yg.std((-2, -1)).flatten() / x.std()
+    assert float(rg.std()) > 0.02 and abs(float(rg.square().mean()) - 1) < 0.15
+    with pytest.raises(ValueError, match="noise_kind"):
+        CARSynthesizer(noise_kind="white")
+
+
 def test_spectral_method_has_the_model_covariance():
     """method="spectral" is the torus CAR: its variance and lag-1 covariances are the model's
     (density sampled on the output grid); "auto" keeps the recursion for a fit whose transient

@@ -227,3 +227,29 @@ def test_band_limit_factor_on_a_blurred_photograph():
     with pytest.raises(ValueError, match="radial"):
         GMRFParams(coef=p.coef, sigma2=p.sigma2, mean=p.mean, support=p.support, basis=p.basis,
                    radial=p.radial[:, :5])
+
+
+def test_random_phase_draws_have_the_models_spectrum_in_every_draw():
+    """The default noise is random-phase (spectral.white_spectrum(kind="phase")): each draw's
+    periodogram is the model's density on the output grid (DC dropped), so a grey field has the
+    calibrated variance in every draw; "gaussian" draws the Gaussian field, whose periodogram
+    scatters around it (an exponential variable per frequency)."""
+    from torchbtf.textures import real_texture
+
+    x = real_texture("grass", "blur", 48, dtype=F64)
+    p = GMRFEstimator(stabilize=True)(x)
+    S = p.spectral_density((40, 56))[0, 0]  # (the rfft half grid)
+    S[0, 0] = 0
+    for s in range(3):
+        y = GMRFSynthesizer()(p, (40, 56), generator=torch.Generator().manual_seed(s))
+        P = torch.fft.rfft2(y[0, 0] - p.mean[0, 0]).abs().square() / (40 * 56)
+        torch.testing.assert_close(P, S, rtol=1e-8, atol=1e-12 * float(S.max()))
+        # At the crop's size: its variance (calibrated there), in every draw.
+        y = GMRFSynthesizer()(p, (48, 48), generator=torch.Generator().manual_seed(s))
+        torch.testing.assert_close(y.var(unbiased=False), x.var(unbiased=False), rtol=1e-8, atol=0)
+    g = GMRFSynthesizer(noise_kind="gaussian")(p, (40, 56), generator=torch.Generator().manual_seed(0))
+    P = torch.fft.rfft2(g[0, 0] - p.mean[0, 0]).abs().square() / (40 * 56)
+    ratio = (P / S.clamp_min(1e-300))[S > 0]
+    assert 0.7 < float(ratio.std()) < 1.3  # an exponential variable's std is its mean, 1
+    with pytest.raises(ValueError, match="noise_kind"):
+        gmrf_synthesize(p, (8, 8), noise_kind="poisson")

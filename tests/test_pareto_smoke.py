@@ -53,8 +53,9 @@ def test_sweep_rows_are_finite_and_complete(pareto, swept):
     cost = [r["fit"] + r["cold"] for r in rows]
     assert [r["front"] for r in rows] == pareto.pareto_front(cost, [r["error"] for r in rows])
     assert any(r["front"] for r in rows) and any(r["syn_front"] for r in rows)
-    best = min(rows, key=lambda r: r["error"])
-    assert best["front"] and best["syn_front"]
+    # The lowest error is on each front: of tied rows (ms2 and ms3 can draw the same field), the cheapest.
+    assert min(rows, key=lambda r: (r["error"], r["fit"] + r["cold"]))["front"]
+    assert min(rows, key=lambda r: (r["error"], r["warm"]))["syn_front"]
     assert floor is not None and all(math.isfinite(floor[k]) for k in ("spectrum_db", "delta_e", "error"))
     assert 0 < floor["error"] < 20
 

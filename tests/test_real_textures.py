@@ -154,7 +154,9 @@ def test_a_near_unit_root_car_fit_leaves_no_spectral_line(monkeypatch):
 
     def fit_and_draw():
         p = CAREstimator(stabilize=True)(x)
-        ys = torch.cat([CARSynthesizer()(p, (192, 192), generator=torch.Generator().manual_seed(s)) for s in range(8)])
+        # Gaussian draws: a line shows as their scatter (random-phase draws have its power exactly).
+        syn = CARSynthesizer(noise_kind="gaussian")
+        ys = torch.cat([syn(p, (192, 192), generator=torch.Generator().manual_seed(s)) for s in range(8)])
         r = ys.double().std(dim=(-2, -1))[:, 0] / x.double().std()
         n = car._density_spread(p.coef.double(), p.noise_cov.double(), p.support, (192, 192))
         return r, p, n
@@ -167,3 +169,21 @@ def test_a_near_unit_root_car_fit_leaves_no_spectral_line(monkeypatch):
     monkeypatch.setattr(sar, "SPREAD_FRACTION", 0.0)  # the guard off: the line is back
     r, p, n = fit_and_draw()
     assert float(n.max()) < 2 and float(r.std() / r.mean()) > 0.2, (n, r)
+
+
+def test_random_phase_draws_have_the_calibrated_variance_in_every_draw():
+    # The synthesizers' default noise is random-phase (spectral.white_spectrum(kind="phase")):
+    # each draw's periodogram is the model's density, so a grey crop's fit (SAR, and ms3 whose
+    # finest level it is) draws the crop's variance exactly in every draw at the crop's size.
+    # Gaussian draws of the same fits scatter: a blurred crop's power sits in few frequencies.
+    from torchbtf import MultiscaleModel, factor_model
+
+    x = real_texture("gravel", "blur", 64, dtype=torch.float64)
+    for model in (factor_model("sar", stabilize=True), MultiscaleModel(levels=3, factor="sar", stabilize=True)):
+        p = model.fit(x)
+        r = torch.stack([model.sample(p, (64, 64), generator=torch.Generator().manual_seed(s)).std() for s in range(6)])
+        torch.testing.assert_close(r / x.std(), torch.ones(6, dtype=torch.float64), atol=1e-6, rtol=0)
+    gauss = factor_model("sar", synthesizer_options={"noise_kind": "gaussian"}, stabilize=True)
+    p = gauss.fit(x)
+    r = torch.stack([gauss.sample(p, (64, 64), generator=torch.Generator().manual_seed(s)).std() for s in range(6)])
+    assert float((r / x.std() - 1).abs().max()) > 0.03

@@ -239,16 +239,17 @@ def test_filter_cache_sees_in_place_edits_and_equal_params():
     torch.testing.assert_close(f2, SARSynthesizer().filter(p, (16, 16)))
 
 
+@pytest.mark.parametrize("kind", ["gaussian", "phase"])
 @pytest.mark.parametrize("size", [(8, 8), (6, 7), (5, 4)])
-def test_cpu_inverse_real_fft_takes_the_hermitian_part_of_columns_0_and_half(size):
+def test_cpu_inverse_real_fft_takes_the_hermitian_part_of_columns_0_and_half(size, kind):
     """sar_synthesize relies on it on the CPU (it only rescales those columns of the noise)."""
-    from torchbtf.models.sar import _half_spectrum_noise, white_spectrum
+    from torchbtf.models.spectral import _half_spectrum_noise, white_spectrum
 
     H, W = size
     g = torch.Generator().manual_seed(0)
-    a = _half_spectrum_noise((3, 2, H, W), torch.float64, "cpu", g, 1.0, explicit=False)
+    a = _half_spectrum_noise((3, 2, H, W), torch.float64, "cpu", g, 1.0, explicit=False, phase=kind == "phase")
     g.manual_seed(0)
-    b = white_spectrum((3, 2, H, W), torch.float64, generator=g, std=1.0)
+    b = white_spectrum((3, 2, H, W), torch.float64, generator=g, std=1.0, kind=kind)
     torch.testing.assert_close(torch.fft.irfft2(a, s=size), torch.fft.irfft2(b, s=size), atol=1e-12, rtol=0)
 
 
@@ -279,13 +280,16 @@ def _factor_matrix(fac, C):
     return U * D[:, None]
 
 
+@pytest.mark.parametrize("kind", ["gaussian", "phase"])
 @pytest.mark.parametrize("W", [24, 23])
-def test_draw_factor_has_the_filters_density_and_the_draw_is_that_factor(W):
-    from torchbtf.models.sar import _half_spectrum_noise, draw_factor
+def test_draw_factor_has_the_filters_density_and_the_draw_is_that_factor(W, kind):
+    from torchbtf.models.sar import draw_factor
+    from torchbtf.models.spectral import _half_spectrum_noise
 
     H = 32
+    phase = kind == "phase"
     p = true_params(noncausal_support())
-    syn = SARSynthesizer(draw="cholesky")
+    syn = SARSynthesizer(draw="cholesky", noise_kind=kind)
     F = syn.filter(p, (H, W))
     fac = draw_factor(F, W)
     fused = syn._entry(p, (H, W))[1]  # built inside the filter's block loop: the same factor
@@ -301,14 +305,15 @@ def test_draw_factor_has_the_filters_density_and_the_draw_is_that_factor(W):
     # The synthesizer's draw is irfft2(L · noise): the same half-spectrum noise as the filter path.
     y = syn(p, (H, W), generator=torch.Generator().manual_seed(3))
     e = _half_spectrum_noise((1, 3, H, W), torch.float64, "cpu", torch.Generator().manual_seed(3),
-                             1 / math.sqrt(2 * H * W), explicit=False)
+                             1 / math.sqrt(2 * H * W), explicit=False, phase=phase)
     z = torch.einsum("bijhw,bjhw->bihw", L, e)
     z[..., 0, 0] = p.mean
     torch.testing.assert_close(y, torch.fft.irfft2(z, s=(H, W), norm="forward"), atol=1e-12, rtol=0)
     # float32 params: float32 noise, the same factor to float32 rounding.
-    y32 = SARSynthesizer(draw="cholesky")(p.to(torch.float32), (H, W), generator=torch.Generator().manual_seed(3))
+    y32 = SARSynthesizer(draw="cholesky", noise_kind=kind)(p.to(torch.float32), (H, W),
+                                                           generator=torch.Generator().manual_seed(3))
     e = _half_spectrum_noise((1, 3, H, W), torch.float32, "cpu", torch.Generator().manual_seed(3),
-                             1 / math.sqrt(2 * H * W), explicit=False)
+                             1 / math.sqrt(2 * H * W), explicit=False, phase=phase)
     z = torch.einsum("bijhw,bjhw->bihw", L, e.to(torch.complex128))
     z[..., 0, 0] = p.mean
     ref = torch.fft.irfft2(z, s=(H, W), norm="forward")
@@ -373,7 +378,7 @@ def test_bad_options():
 
 
 def test_white_spectrum_has_the_distribution_of_the_fft_of_white_noise():
-    from torchbtf.models.sar import white_spectrum
+    from torchbtf.models.spectral import white_spectrum
 
     H, W, n = 6, 8, 20000
     e = white_spectrum((n, 1, H, W), torch.float64, generator=torch.Generator().manual_seed(0))
@@ -384,6 +389,31 @@ def test_white_spectrum_has_the_distribution_of_the_fft_of_white_noise():
     e_odd = white_spectrum((n, 1, 5, 7), torch.float64, generator=torch.Generator().manual_seed(1))
     x_odd = torch.fft.irfft2(e_odd, s=(5, 7))
     assert float((torch.cov(x_odd.reshape(n, 35).T) - torch.eye(35, dtype=torch.float64)).abs().max()) < 0.05
+
+
+def test_random_phase_white_spectrum_is_white_unit_modulus_and_keeps_the_gaussian_phase():
+    from torchbtf.models.spectral import white_spectrum
+
+    for H, W in ((6, 8), (5, 7)):
+        n = 20000
+        g = torch.Generator().manual_seed(0)
+        e = white_spectrum((n, 1, H, W), torch.float64, generator=g, kind="phase")
+        # Every entry at the root mean power sqrt(N) of rfft2(randn): a flat periodogram in each draw.
+        torch.testing.assert_close(e.abs(), torch.full(e.shape, math.sqrt(H * W), dtype=torch.float64))
+        x = torch.fft.irfft2(e, s=(H, W))
+        assert torch.allclose(torch.fft.rfft2(x), e, atol=1e-10)  # a valid (Hermitian) real spectrum
+        assert float(((x ** 2).mean((-2, -1)) - 1).abs().max()) < 1e-12  # unit variance in every draw
+        cov = torch.cov(x.reshape(n, H * W).T)
+        assert float((cov - torch.eye(H * W, dtype=torch.float64)).abs().max()) < 0.05  # white (5 σ)
+        # The interior columns keep the phase of the Gaussian draw of the same generator state.
+        gauss = white_spectrum((n, 1, H, W), torch.float64, generator=torch.Generator().manual_seed(0))
+        inner = slice(1, (W - 1) // 2 + 1)
+        torch.testing.assert_close((e[..., inner] / gauss[..., inner]).angle(),
+                                   torch.zeros_like(e[..., inner].real), atol=1e-9, rtol=0)
+    with pytest.raises(ValueError, match="noise_kind must be one of"):
+        white_spectrum((1, 1, 4, 4), torch.float64, kind="uniform")
+    with pytest.raises(ValueError, match="noise_kind must be one of.*'pink'"):
+        SARSynthesizer(noise_kind="pink")
 
 
 @pytest.mark.parametrize("support", [

@@ -762,7 +762,8 @@ class MultiscaleModel:
         p = params.levels[skip_levels]
         if p.basis is not None:  # the blended filter acts on the colour planes themselves
             p = dataclasses.replace(p, basis=None)
-        return sar_synthesize(p, out, generator, filt=self.filter(params, out, skip_levels))
+        return sar_synthesize(p, out, generator, filt=self.filter(params, out, skip_levels),
+                              noise_kind=self.models[skip_levels].synthesizer.noise_kind)
 
     def clear_cache(self) -> None:
         self._cache.clear()

@@ -32,12 +32,15 @@ from .base import (
 )
 from .region import StationaryRegion
 from .spectral import (
+    DEFAULT_NOISE,
     _radial_filter,
+    check_noise_kind,
     fit_colour_band,
     half_weights,
     kl_basis,
     kl_inverse,
     periodic_component,
+    white_spectrum,
 )
 
 __all__ = [
@@ -765,8 +768,10 @@ class CAREstimator(nn.Module):
             cov = _lambda(fit["V"], coef, support) / fit["beta"]
             if self.spectral == "pca2d":
                 cov = torch.diag_embed(torch.diagonal(cov, dim1=1, dim2=2))
-        C, h, w = x.shape[1:]
-        target = torch.diagonal(G, dim1=1, dim2=2)[:, :C] / n  # sample variances of the (KL) planes
+        h, w = x.shape[-2:]
+        # The crop's sample variances of the (KL) planes: over every pixel, not only the Gram
+        # matrix's interior (a blurred 64² brick crop's interior has 0.88x the crop's variance).
+        target = _model_planes(x, basis).square().mean((-2, -1))
         grid = (max(h, min(4 * h, 256)), max(w, min(4 * w, 256)))
         # Exact for the synthesis that method "auto" will use: the recursion's stationary field
         # seen through an h×w window, or the spectral draw on the h×w torus (DC excluded).
@@ -965,7 +970,7 @@ def car_spectral_filter(params: CARParams, size: tuple[int, int]) -> torch.Tenso
 
 
 def _car_spectral(params: CARParams, size: tuple[int, int], generator: torch.Generator | None,
-                  F: torch.Tensor | None = None) -> torch.Tensor:
+                  F: torch.Tensor | None = None, noise_kind: str = DEFAULT_NOISE) -> torch.Tensor:
     """The torus CAR ``B Y = e`` on ``size`` by FFT: ``Ŷ_t = B_t^{-1} Σ^{1/2} ε̂_t``, DC dropped (the mean's).
 
     Its covariance is the model's spectral density sampled on the output grid, exactly (what
@@ -978,8 +983,11 @@ def _car_spectral(params: CARParams, size: tuple[int, int], generator: torch.Gen
     dt, dev = params.dtype, params.device
     if F is None:
         F = car_spectral_filter(params, (H, W))
-    eps = torch.randn(B, C, H, W, generator=generator, dtype=dt, device=dev)
-    E = torch.fft.rfft2(eps.to(torch.float64))
+    if noise_kind == "phase":  # random-phase noise: every draw has the spectrum exactly
+        E = white_spectrum((B, C, H, W), torch.float64, dev, generator, kind="phase")
+    else:
+        eps = torch.randn(B, C, H, W, generator=generator, dtype=dt, device=dev)
+        E = torch.fft.rfft2(eps.to(torch.float64))
     Y = torch.einsum("bhwij,bjhw->bihw", F, E)
     Y[..., 0, 0] = 0
     return torch.fft.irfft2(Y, s=(H, W)).to(dt)
@@ -987,7 +995,7 @@ def _car_spectral(params: CARParams, size: tuple[int, int], generator: torch.Gen
 
 def car_synthesize(params: CARParams, size, generator: torch.Generator | None = None,
                    margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3,
-                   method: str = "auto", spectral_filter=None) -> torch.Tensor:
+                   method: str = "auto", spectral_filter=None, noise_kind: str = DEFAULT_NOISE) -> torch.Tensor:
     """Draw one CAR field per batch entry (functional core).
 
     ``method="recursion"``: the causal recursion runs on ``(H + margin) × (W + 2·margin)`` from
@@ -999,7 +1007,9 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
     (:func:`car_synthesis_method`; :class:`CAREstimator` calibrates each fit's variance for the
     method ``"auto"`` will use). ``spectral_filter``: a callable returning the spectral draw's
     :func:`car_spectral_filter` at ``size`` (a synthesizer's cache), used where a batch is drawn
-    spectrally as a whole.
+    spectrally as a whole. ``noise_kind``: the spectral draw's white noise, ``"phase"`` (default,
+    random-phase noise: the draw has the model's spectrum on the torus exactly) or
+    ``"gaussian"``; the recursion always draws Gaussian noise (its input is in the pixel domain).
 
     Shape:
         returns ``(B, C, H, W)`` in ``params.dtype``.
@@ -1015,6 +1025,7 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
         raise ValueError(f"margin must be a non-negative int, got {margin!r}")
     if method not in SYNTHESIS_METHODS:
         raise ValueError(f"method must be one of {SYNTHESIS_METHODS}, got {method!r}")
+    check_noise_kind(noise_kind)
     # A 64² grid (a subgrid of the estimator's 128² check grid, so a stabilized fit passes).
     det, rad = _validity(params.coef, params.support, (64, 64))
     if (det < tol).any() or (rad >= 1).any():
@@ -1027,7 +1038,7 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
     spectral = torch.full((B,), method == "spectral", dtype=torch.bool, device=dev) if method != "auto" \
         else car_synthesis_method(params.coef, params.support, margin, rad).to(dev)
     if bool(spectral.all()):
-        z = _car_spectral(params, (H, W), generator, None if spectral_filter is None else spectral_filter())
+        z = _car_spectral(params, (H, W), generator, None if spectral_filter is None else spectral_filter(), noise_kind)
     else:
         # With a band-limit factor the recursion also runs a bottom margin: the factor is applied by
         # FFT on the whole rectangle, whose wrap-around then stays in the discarded margins.
@@ -1047,7 +1058,8 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
         z = z[:, :, margin:margin + H, margin:margin + W]
         z = z - z.mean((-2, -1), keepdim=True)
         if bool(spectral.any()):  # a mixed batch: the near-unit-root entries from their spectrum
-            z = torch.where(spectral[:, None, None, None], _car_spectral(params, (H, W), generator), z)
+            z = torch.where(spectral[:, None, None, None],
+                            _car_spectral(params, (H, W), generator, noise_kind=noise_kind), z)
     if params.basis is not None:
         return kl_inverse(z, params.mean, params.basis)
     return z + params.mean.to(dt)[..., None, None]
@@ -1070,6 +1082,8 @@ class CARSynthesizer(nn.Module):
         See :func:`car_synthesize`.
     cache_size : int
         Spectral filters kept (a warm 512²×3 draw: 22 ms instead of 130).
+    noise_kind : {"phase", "gaussian"}
+        The spectral draw's white noise (:func:`car_synthesize`); ``"phase"`` by default.
 
     Shape:
         ``forward(params, size=(H, W), generator=None)`` → ``(B, C, H, W)`` in params' dtype.
@@ -1082,10 +1096,11 @@ class CARSynthesizer(nn.Module):
     """
 
     def __init__(self, margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3,
-                 method: str = "auto", cache_size: int = 8):
+                 method: str = "auto", cache_size: int = 8, noise_kind: str = DEFAULT_NOISE):
         super().__init__()
         if method not in SYNTHESIS_METHODS:
             raise ValueError(f"method must be one of {SYNTHESIS_METHODS}, got {method!r}")
+        self.noise_kind = check_noise_kind(noise_kind)
         self.margin, self.tol, self.guard, self.method = margin, float(tol), float(guard), method
         self.cache_size = int(cache_size)
         self._cache = FilterCache()  # the spectral draws' filters
@@ -1104,7 +1119,7 @@ class CARSynthesizer(nn.Module):
             raise TypeError(f"expected CARParams, got {type(params).__name__}")
         size = check_size(size)
         return car_synthesize(params, size, generator, self.margin, self.tol, self.guard, self.method,
-                              spectral_filter=lambda: self._spectral_filter(params, size))
+                              spectral_filter=lambda: self._spectral_filter(params, size), noise_kind=self.noise_kind)
 
     def extra_repr(self) -> str:
-        return f"margin={self.margin}, tol={self.tol:g}, method={self.method!r}"
+        return f"margin={self.margin}, tol={self.tol:g}, method={self.method!r}, noise_kind={self.noise_kind!r}"

@@ -38,12 +38,15 @@ from .base import (
 )
 from .region import StationaryRegion
 from .spectral import (
+    DEFAULT_NOISE,
     _radial_filter,
+    check_noise_kind,
     fit_colour_band,
     half_weights,
     kl_basis,
     kl_forward,
     kl_inverse,
+    white_spectrum,
 )
 
 __all__ = [
@@ -516,11 +519,16 @@ def _colour_scale(radial: torch.Tensor, coef: torch.Tensor, sigma2: torch.Tensor
 
 # ---------------------------------------------------------------------------- synthesis
 def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None = None,
-                    tol: float = DEFAULT_TOL / 10, noise: torch.Tensor | None = None) -> torch.Tensor:
+                    tol: float = DEFAULT_TOL / 10, noise: torch.Tensor | None = None,
+                    noise_kind: str = DEFAULT_NOISE) -> torch.Tensor:
     """Draw one GMRF field per batch entry on the ``H × W`` torus by FFT (functional core).
 
     ``Y = IFFT(sqrt(S) · FFT(ε)) `` per decorrelated plane (the DC term dropped: the field's mean
     is ``params.mean``), then the KL back-transform.
+
+    ``noise_kind`` (drawn noise only): ``"phase"`` (default) random-phase noise
+    (:func:`~torchbtf.models.spectral.white_spectrum`: every draw has the model's power spectrum),
+    ``"gaussian"`` the Gaussian field (``rfft2`` of ``randn``).
 
     Shape:
         returns ``(B, C, H, W)`` in ``params.dtype``; ``noise`` (optional) is the white unit
@@ -542,11 +550,14 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
             f"GMRF params of batch entry {b} are invalid at size {H}x{W}: min_ω (1 − 2 Σ a_s cos ω·s) = "
             f"{float(mn[b]):.3g} < tolerance {tol:g}")
     filt = (params.sigma2.to(torch.float64)[..., None, None] / den).sqrt().to(dt)
-    if noise is None:
-        noise = torch.randn(B, C, H, W, generator=generator, dtype=dt, device=dev)
-    elif tuple(noise.shape) != (B, C, H, W):
-        raise ValueError(f"noise must be ({B}, {C}, {H}, {W}), got {tuple(noise.shape)}")
-    Z = torch.fft.rfft2(noise.to(dt)) * filt
+    if noise is None and check_noise_kind(noise_kind) == "phase":
+        Z = white_spectrum((B, C, H, W), dt, dev, generator, kind="phase") * filt
+    else:
+        if noise is None:
+            noise = torch.randn(B, C, H, W, generator=generator, dtype=dt, device=dev)
+        elif tuple(noise.shape) != (B, C, H, W):
+            raise ValueError(f"noise must be ({B}, {C}, {H}, {W}), got {tuple(noise.shape)}")
+        Z = torch.fft.rfft2(noise.to(dt)) * filt
     Z[..., 0, 0] = 0  # DC: the mean's (what the calibration excludes); a near-unit-root fit's DC gain is huge
     M = _band_matrix(params.radial, (H, W))
     if M is not None:  # the colour band-limit factor mixes the KL planes per frequency
@@ -564,6 +575,8 @@ class GMRFSynthesizer(nn.Module):
     ----------
     tol : float
         Validity tolerance on the spectral denominator at the output grid's frequencies.
+    noise_kind : {"phase", "gaussian"}
+        The drawn white noise (:func:`gmrf_synthesize`); ``"phase"`` by default.
 
     Shape:
         ``forward(params, size=(H, W), generator=None)`` → ``(B, C, H, W)`` in params' dtype.
@@ -575,15 +588,16 @@ class GMRFSynthesizer(nn.Module):
     torch.Size([1, 3, 64, 48])
     """
 
-    def __init__(self, tol: float = DEFAULT_TOL / 10):
+    def __init__(self, tol: float = DEFAULT_TOL / 10, noise_kind: str = DEFAULT_NOISE):
         super().__init__()
         self.tol = float(tol)
+        self.noise_kind = check_noise_kind(noise_kind)
 
     def forward(self, params: GMRFParams, size=(256, 256), generator: torch.Generator | None = None,
                 noise: torch.Tensor | None = None) -> torch.Tensor:
         if not isinstance(params, GMRFParams):
             raise TypeError(f"expected GMRFParams, got {type(params).__name__}")
-        return gmrf_synthesize(params, size, generator, self.tol, noise)
+        return gmrf_synthesize(params, size, generator, self.tol, noise, self.noise_kind)
 
     def extra_repr(self) -> str:
-        return f"tol={self.tol:g}"
+        return f"tol={self.tol:g}, noise_kind={self.noise_kind!r}"

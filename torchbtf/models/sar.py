@@ -44,7 +44,10 @@ from .base import (
 )
 from .region import StationaryRegion, check_grid, min_abs
 from .spectral import (
+    DEFAULT_NOISE,
     MOISAN_ROUNDS,
+    _half_spectrum_noise,
+    check_noise_kind,
     fit_colour_band,
     kl_basis,
     kl_forward,
@@ -935,45 +938,6 @@ def _complex_of(dtype: torch.dtype) -> torch.dtype:
     return torch.complex64 if dtype in (torch.float32, torch.float16, torch.bfloat16) else torch.complex128
 
 
-def white_spectrum(shape, dtype: torch.dtype, device=None, generator: torch.Generator | None = None,
-                   scaled: bool = True, std: float | None = None) -> torch.Tensor:
-    """The rfft2 half spectrum of unit white Gaussian noise, drawn directly (no forward FFT).
-
-    Interior columns are complex with independent ``N(0, N/2)`` real and imaginary parts; the
-    columns ``t2 = 0`` (and ``W/2`` for even W) are made Hermitian along rows, with real
-    self-conjugate entries of variance ``N``: exactly the distribution of ``rfft2(randn)``.
-
-    ``scaled=False`` leaves out the factor ``sqrt(N / 2)`` (callers fold it into a later pass);
-    ``std`` replaces that factor by any other (drawn at that scale, no extra pass).
-
-    Shape:
-        ``shape = (B, C, H, W)`` → complex ``(B, C, H, W // 2 + 1)``.
-    """
-    H, W = shape[-2:]
-    if std is None:
-        std = math.sqrt(H * W / 2) if scaled else 1.0
-    return _half_spectrum_noise(shape, dtype, device, generator, std, explicit=True)
-
-
-def _half_spectrum_noise(shape, dtype, device, generator, std: float, explicit: bool | None) -> torch.Tensor:
-    """Worker of :func:`white_spectrum`. ``explicit=False`` leaves columns 0 and W/2 as drawn
-    (scaled by sqrt 2) for an inverse real FFT that takes their Hermitian part itself;
-    ``None`` leaves them as drawn, unscaled (a :class:`DrawFactor` has the sqrt 2 folded in)."""
-    B, C, H, W = shape
-    Wr = W // 2 + 1
-    z = torch.empty(B, C, H, Wr, 2, dtype=dtype, device=device).normal_(0.0, std, generator=generator)
-    e = torch.view_as_complex(z)
-    if explicit is None:
-        return e
-    # Columns 0 and W/2 (even W) in one strided view; each made Hermitian along rows.
-    cols = e[..., :: Wr - 1] if W % 2 == 0 and Wr > 1 else e[..., :1]
-    if explicit:
-        cols.add_(cols.index_select(-2, _neg_rows(H, e.device)).conj()).mul_(1 / math.sqrt(2))
-    else:
-        cols.mul_(math.sqrt(2))
-    return e
-
-
 class DrawFactor(NamedTuple):
     """A cheaper filter for *drawing* a colour-coupled field: ``U · (D ⊙ ε̂)`` per frequency.
 
@@ -1118,45 +1082,49 @@ def draw_factor(filt: torch.Tensor, W: int, row_block: int | None = None) -> Dra
     return fb.result()
 
 
-@functools.lru_cache(maxsize=64)
-def _neg_rows(H: int, device) -> torch.Tensor:
-    """``(-arange(H)) % H`` (the row of each frequency's conjugate), cached per (H, device)."""
-    return (-torch.arange(H, device=device)) % H
-
-
 def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = None,
                    filt: torch.Tensor | None = None, noise: torch.Tensor | None = None,
                    tol: float = DEFAULT_TOL, zero_mean: bool = True,
-                   factor: DrawFactor | None = None) -> torch.Tensor:
+                   factor: DrawFactor | None = None, noise_kind: str = DEFAULT_NOISE) -> torch.Tensor:
     """Draw one field per batch entry: ``Y = IDFT(F_t · DFT(ε)) + mean`` (functional core).
 
     ``zero_mean=True`` drops the DC noise term, so the field's spatial mean is exactly
     ``params.mean`` (for low-pass textures ``|det Λ_0|`` is tiny and the exact field's sample
     mean would wander by ``sqrt(S_0 / N)``); ``False`` draws the exact SAR field.
 
+    ``noise_kind`` (drawn noise only, :func:`~torchbtf.models.spectral.white_spectrum`): ``"phase"`` (default) draws
+    random-phase noise, so every draw's periodogram is the model's density on the output grid
+    and a one-plane field's (or a diagonal model's planes') sample variance is the calibrated
+    one exactly: no draw-to-draw scatter of the power (measured on 8 real textures at 96², median
+    spectrum distance to the exemplar 0.87 → 0.53 dB native, docs/real_textures.md).
+    ``"gaussian"``: the Gaussian field (the SAR model's own law), whose periodogram scatters
+    as an exponential variable around the density at every frequency.
+
     Shape:
         returns ``(B, C, H, W)`` in ``params.dtype``; ``noise`` (optional) is the white unit
         noise ``ε`` of that shape; when not given its spectrum is drawn from ``generator``
-        directly in the frequency domain (:func:`white_spectrum`), saving the forward FFT.
+        directly in the frequency domain (:func:`~torchbtf.models.spectral.white_spectrum`), saving the forward FFT.
         ``factor`` (optional, :func:`draw_factor` of ``filt``) draws the same random field
         more cheaply; it is used only for drawn noise.
     """
     H, W = check_size(size)
     B, C = params.sigma2.shape
+    phase = check_noise_kind(noise_kind) == "phase"
     dtype = params.coef.dtype  # params.dtype, without the dataclass walk (per-sample path)
     if filt is None:
         filt = sar_filter(params, (H, W), _complex_of(dtype), tol)
     through_factor = noise is None and factor is not None and (factor.dc or zero_mean)
     if through_factor:
         e = _half_spectrum_noise((B, C, H, W), dtype, filt.device, generator, 1.0 / math.sqrt(2 * H * W),
-                                 None if factor.folded else True)
+                                 None if factor.folded else True, phase)
     elif noise is None:
         # Drawn at the scale that makes an unnormalised inverse FFT give the field:
         # sqrt(N / 2) (the spectrum of unit noise) times 1 / N (the inverse DFT). On the CPU the
         # inverse real FFT takes the Hermitian part of columns 0 and W/2 itself (tested), so
         # they are only rescaled, not symmetrised: the same field, a few small ops fewer.
         explicit = filt.device.type != "cpu"
-        e = _half_spectrum_noise((B, C, H, W), dtype, filt.device, generator, 1.0 / math.sqrt(2 * H * W), explicit)
+        e = _half_spectrum_noise((B, C, H, W), dtype, filt.device, generator, 1.0 / math.sqrt(2 * H * W), explicit,
+                                 phase)
     elif tuple(noise.shape) != (B, C, H, W):
         raise ValueError(f"noise must be ({B}, {C}, {H}, {W}), got {tuple(noise.shape)}")
     elif not bool(torch.isfinite(noise).all()):
@@ -2398,6 +2366,10 @@ class SARSynthesizer(nn.Module):
         built (measured at 512²×3 against one noise + rfft2 + irfft2: warm 0.83× instead of
         0.92×, cold 6.1× instead of 4.3×; :class:`~torchbtf.data.TextureStream` uses it). A seed gives a different
         image under each; explicit ``noise`` always goes through the filter.
+    noise_kind : {"phase", "gaussian"}
+        The drawn white noise (:func:`sar_synthesize`): ``"phase"`` (default), random-phase
+        noise, every draw with the model's power spectrum exactly; ``"gaussian"``, the Gaussian
+        SAR field itself. A seed gives the same phases under both.
 
     Shape:
         ``forward(params, size=(H, W), generator=None)`` → ``(B, C, H, W)`` in params' dtype.
@@ -2411,12 +2383,13 @@ class SARSynthesizer(nn.Module):
     """
 
     def __init__(self, tol: float = DEFAULT_TOL / 100, cache_size: int = 8, zero_mean: bool = True,
-                 draw: str = "filter"):
+                 draw: str = "filter", noise_kind: str = DEFAULT_NOISE):
         super().__init__()
         _check_positive("tol", tol, zero=True)
         if draw not in ("filter", "cholesky"):
             raise ValueError(f"draw must be 'filter' or 'cholesky', got {draw!r}")
         self.draw = draw
+        self.noise_kind = check_noise_kind(noise_kind)
         self.tol = float(tol)
         self.zero_mean = bool(zero_mean)
         self.cache_size = int(cache_size)
@@ -2471,4 +2444,5 @@ class SARSynthesizer(nn.Module):
             raise TypeError(f"expected SARParams, got {type(params).__name__}")
         size = check_size(size)
         F, factor = self._entry(params, size)
-        return sar_synthesize(params, size, generator, filt=F, noise=noise, zero_mean=self.zero_mean, factor=factor)
+        return sar_synthesize(params, size, generator, filt=F, noise=noise, zero_mean=self.zero_mean, factor=factor,
+                              noise_kind=self.noise_kind)

@@ -4,7 +4,7 @@ Karhunen–Loève (PCA) decorrelation of spectral planes, for the 2D model varia
 variants": decorrelate the d planes with the eigenvectors of the image's colour covariance, fit d
 independent 2D models, synthesize, transform back); Moisan's periodic component; the colour
 band-limit factor (a real ``C × C`` matrix per ring, :func:`fit_colour_band`) of the SAR, CAR
-and GMRF.
+and GMRF; the synthesizers' white noise in the frequency domain (:func:`white_spectrum`).
 """
 from __future__ import annotations
 
@@ -14,6 +14,8 @@ import math
 import torch
 
 __all__ = [
+    "NOISE_KINDS",
+    "check_noise_kind",
     "fit_colour_band",
     "half_weights",
     "kl_basis",
@@ -22,7 +24,14 @@ __all__ = [
     "moisan_crop_density",
     "periodic_component",
     "periodic_spectrum",
+    "white_spectrum",
 ]
+
+# The synthesizers' white noise (:func:`white_spectrum`): "phase" keeps the Gaussian draw's phase
+# and gives every frequency its expected modulus (random-phase noise: each draw has the model's
+# power spectrum and, for one plane, its variance exactly); "gaussian" is the Gaussian field.
+NOISE_KINDS = ("phase", "gaussian")
+DEFAULT_NOISE = "phase"
 
 
 def kl_basis(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -371,3 +380,95 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
         vk = k[valid]
         Rt = Rt[:, vk[(k[:, None] - vk[None, :]).abs().argmin(1)]] if vk.numel() else torch.eye(C).expand_as(Rt)
     return Rt
+
+
+# ---------------------------------------------------------------------------- white noise
+@functools.lru_cache(maxsize=64)
+def _neg_rows(H: int, device) -> torch.Tensor:
+    """``(-arange(H)) % H`` (the row of each frequency's conjugate), cached per (H, device)."""
+    return (-torch.arange(H, device=device)) % H
+
+
+def check_noise_kind(kind) -> str:
+    """``kind`` if it is one of :data:`NOISE_KINDS`, else a ValueError naming it."""
+    if kind not in NOISE_KINDS:
+        raise ValueError(f"noise_kind must be one of {NOISE_KINDS}, got {kind!r}")
+    return kind
+
+
+def white_spectrum(shape, dtype: torch.dtype, device=None, generator: torch.Generator | None = None,
+                   scaled: bool = True, std: float | None = None, kind: str = "gaussian") -> torch.Tensor:
+    """The rfft2 half spectrum of unit white noise, drawn directly (no forward FFT).
+
+    ``kind="gaussian"``: white Gaussian noise. Interior columns are complex with independent
+    ``N(0, N/2)`` real and imaginary parts; the columns ``t2 = 0`` (and ``W/2`` for even W) are
+    made Hermitian along rows, with real self-conjugate entries of variance ``N``: exactly the
+    distribution of ``rfft2(randn)``.
+
+    ``kind="phase"``: random-phase noise (Galerne, Gousseau & Morel 2011). The same draw's phase
+    with every entry's modulus set to its root mean power ``sqrt(N)`` (self-conjugate entries
+    ``±sqrt(N)``): white, with the same phases as the Gaussian draw of the same generator state,
+    but a flat periodogram in every draw. A linear filter of it has the filter's power spectrum
+    exactly, so a one-plane field's sample variance is its expected one in every draw; its
+    pixels are Gaussian only asymptotically (a sum of many random-phase cosines).
+
+    ``scaled=False`` leaves out the factor ``sqrt(N / 2)`` (callers fold it into a later pass);
+    ``std`` replaces that factor by any other (drawn at that scale, no extra pass).
+
+    Shape:
+        ``shape = (B, C, H, W)`` → complex ``(B, C, H, W // 2 + 1)``.
+
+    Examples
+    --------
+    >>> e = white_spectrum((1, 1, 8, 8), torch.float64, generator=torch.Generator().manual_seed(0), kind="phase")
+    >>> bool(torch.allclose(e.abs(), torch.full_like(e.abs(), 8.0)))
+    True
+    """
+    H, W = shape[-2:]
+    if std is None:
+        std = math.sqrt(H * W / 2) if scaled else 1.0
+    return _half_spectrum_noise(shape, dtype, device, generator, std, explicit=True, phase=check_noise_kind(kind) == "phase")
+
+
+def _half_spectrum_noise(shape, dtype, device, generator, std: float, explicit: bool | None,
+                         phase: bool = False) -> torch.Tensor:
+    """Worker of :func:`white_spectrum`. ``explicit=False`` leaves columns 0 and W/2 as drawn
+    (scaled by sqrt 2) for an inverse real FFT that takes their Hermitian part itself;
+    ``None`` leaves them as drawn, unscaled (a :class:`DrawFactor` has the sqrt 2 folded in).
+    ``phase``: random-phase noise; its columns 0 and W/2 are always made Hermitian here (the
+    Hermitian part of a unit-modulus draw is not unit-modulus), divided by sqrt 2 for ``None``."""
+    B, C, H, W = shape
+    Wr = W // 2 + 1
+    z = torch.empty(B, C, H, Wr, 2, dtype=dtype, device=device).normal_(0.0, std, generator=generator)
+    e = torch.view_as_complex(z)
+    if phase:
+        return _unit_modulus(e, H, W, std * math.sqrt(2), explicit)
+    if explicit is None:
+        return e
+    # Columns 0 and W/2 (even W) in one strided view; each made Hermitian along rows.
+    cols = e[..., :: Wr - 1] if W % 2 == 0 and Wr > 1 else e[..., :1]
+    if explicit:
+        cols.add_(cols.index_select(-2, _neg_rows(H, e.device)).conj()).mul_(1 / math.sqrt(2))
+    else:
+        cols.mul_(math.sqrt(2))
+    return e
+
+
+def _unit_modulus(e: torch.Tensor, H: int, W: int, modulus: float, explicit: bool | None) -> torch.Tensor:
+    """Random-phase noise from a complex Gaussian half spectrum ``e`` (in place): every entry
+    ``modulus · e / |e|``; columns 0 and W/2 Hermitian along rows (rows ``k ≤ H - k`` keep their
+    phase, the others their conjugate's; the self-conjugate entries are ``±modulus``)."""
+    Wr = e.shape[-1]
+    zr = torch.view_as_real(e)
+    zr.div_(e.abs().clamp_min_(torch.finfo(zr.dtype).tiny).unsqueeze(-1)).mul_(modulus)
+    cols = e[..., :: Wr - 1] if W % 2 == 0 and Wr > 1 else e[..., :1]
+    neg = _neg_rows(H, e.device)
+    rows = torch.arange(H, device=e.device)
+    mirrored = (rows > neg).view(-1, 1)
+    herm = torch.where(mirrored, cols.index_select(-2, neg).conj(), cols)
+    own = (rows == neg).view(-1, 1)
+    herm = torch.where(own, torch.where(herm.real < 0, -1.0, 1.0).to(herm.dtype) * modulus, herm)
+    if explicit is None:
+        herm = herm * (1 / math.sqrt(2))
+    cols.copy_(herm)
+    return e
