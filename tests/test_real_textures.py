@@ -101,8 +101,8 @@ def test_a_shrink_to_the_region_edge_leaves_no_spectral_line(monkeypatch):
 
     x = real_texture("chelsea", "upsample2", size=192)
 
-    def fit_and_draw():
-        r, p = _std_ratio(SAREstimator(stabilize=True), SARSynthesizer(), x, seeds=16)
+    def fit_and_draw():  # Gaussian draws: a line shows as their scatter (random-phase draws have its power)
+        r, p = _std_ratio(SAREstimator(stabilize=True), SARSynthesizer(noise_kind="gaussian"), x, seeds=16)
         n = sar._spread(sar._inverse_power(p.coef.double(), p.support, (192, 192)), p.sigma2, (192, 192))
         return r, p, n
 
@@ -114,7 +114,9 @@ def test_a_shrink_to_the_region_edge_leaves_no_spectral_line(monkeypatch):
     monkeypatch.setattr(sar, "SPREAD_FRACTION", 0.0)  # the guards off: the line is back
     monkeypatch.setattr(sar, "SHRINK_DET", 1e-6)
     r, p, n = fit_and_draw()
-    assert float(n.max()) < 2 and float(r.min()) < 0.7, (n, r)
+    # (calibrated on the 192² lattice, the line's Gaussian draws have a Rayleigh amplitude: their
+    # mean std is sqrt(π)/2 = 0.89x of the variance's root; 0.42x when calibrated on 128²)
+    assert float(n.max()) < 2 and float(r.min()) < 0.9, (n, r)
 
 
 def test_the_shrunk_fits_variance_does_not_depend_on_the_output_size(monkeypatch):
@@ -187,3 +189,22 @@ def test_random_phase_draws_have_the_calibrated_variance_in_every_draw():
     p = gauss.fit(x)
     r = torch.stack([gauss.sample(p, (64, 64), generator=torch.Generator().manual_seed(s)).std() for s in range(6)])
     assert float((r / x.std() - 1).abs().max()) > 0.03
+
+
+def test_a_crop_above_128_is_calibrated_on_its_own_lattice(monkeypatch):
+    # The variance was calibrated on a 128² lattice for larger crops; a blurred 192² hubble crop's
+    # density has peaks between that lattice's frequencies and its draws at the crop's size had
+    # 0.86-0.90x the crop's std (4 draws; 0.88-0.91x over 32). It is now calibrated on the
+    # crop's own lattice (up to sar.CALIBRATION_MAX).
+    from torchbtf.models import sar
+
+    x = real_texture("hubble_deep_field", "blur", size=192, dtype=torch.float32)
+
+    def ratio():
+        r, _ = _std_ratio(SAREstimator(stabilize=True), SARSynthesizer(), x, seeds=4)
+        return r
+
+    r = ratio()
+    assert float((r - 1).abs().max()) < 0.05, r
+    monkeypatch.setattr(sar, "CALIBRATION_MAX", 128)
+    assert float(ratio().min()) < 0.9

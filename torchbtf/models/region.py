@@ -74,6 +74,24 @@ def check_grid(size: tuple[int, int] | None = None, radius: int = 1, factor: int
     return tuple(int(min(hi, max(lo, factor * int(n)))) for n in size)  # type: ignore[return-value]
 
 
+def _steps(v: torch.Tensor, dim: int, wrap: bool) -> torch.Tensor:
+    """The phase steps ``angle(v[k + 1] conj v[k])`` along ``dim`` (with the wrap step ``k = n − 1 → 0``).
+
+    From the real and imaginary parts (atan2 of real tensors is ~3x faster than the complex
+    angle; the same products and sums as the complex multiply).
+    """
+    n = v.shape[dim]
+    a, b = v.real, v.imag
+    a0, b0 = a.narrow(dim, 0, n - 1), b.narrow(dim, 0, n - 1)
+    a1, b1 = a.narrow(dim, 1, n - 1), b.narrow(dim, 1, n - 1)
+    if wrap:
+        a0, b0 = torch.cat([a0, a.narrow(dim, n - 1, 1)], dim), torch.cat([b0, b.narrow(dim, n - 1, 1)], dim)
+        a1, b1 = torch.cat([a1, a.narrow(dim, 0, 1)], dim), torch.cat([b1, b.narrow(dim, 0, 1)], dim)
+    re = torch.mul(a1, a0).add_(b1 * b0)
+    im = torch.mul(b1, a0).sub_(a1 * b0)
+    return torch.atan2(im, re)
+
+
 class StationaryRegion:
     """Membership, margin and shrinking for one model's stationary region.
 
@@ -330,41 +348,43 @@ class StationaryRegion:
                           rows_idx: torch.Tensor | None = None) -> torch.Tensor:
         """The winding test from the phases, on the given column and row loops only (default all)."""
         B = d.shape[0]
-        H = d.shape[-2]
-        sel = d if rows_idx is None else d[:, rows_idx]
-        if self.layout == "half":
-            W, Wr = self.grid[1], d.shape[-1]
-            neg = (-torch.arange(H, device=d.device)) % H
-            if rows_idx is not None:
-                neg = neg[rows_idx]
-            idx = torch.arange(W - Wr, 0, -1, device=d.device)
-            rows = torch.cat([sel, d[:, neg][:, :, idx].conj()], dim=-1)  # (B, h, W) full rows
-        else:
-            rows = sel
+        per = max(1, _CHUNK // max(1, d[0].numel()))
+        if B > per:  # a few images at a time: the passes stay in cache (2.5x at 20 × 512²)
+            return torch.cat([self._winding_ok_exact(d[i:i + per], strict, cols, rows_idx) for i in range(0, B, per)])
 
-        def winding(v: torch.Tensor, dim: int) -> torch.Tensor:
-            if v.shape[dim] == 0 or v.numel() == 0:
-                return torch.zeros(B, dtype=torch.float64, device=d.device)
-            per = max(1, _CHUNK // max(1, v[0].numel()))
-            if v.shape[0] > per:  # a few images at a time: the ~8 passes stay in cache (2.5x at 20 × 512²)
-                return torch.cat([winding(v[i:i + per], dim) for i in range(0, v.shape[0], per)])
-            # angle(roll(v) · conj(v)) from contiguous real planes: the same products and sums
-            # as the complex multiply, and atan2 of real tensors is ~3x faster than the
-            # complex angle (measured bit-equal phases).
-            p = torch.view_as_real(v).movedim(-1, 0).contiguous()  # (2, ...): re, im
-            q = torch.roll(p, -1, dim)
-            re = torch.mul(q[0], p[0]).add_(q[1] * p[1])
-            im = torch.mul(q[1], p[0]).sub_(q[0] * p[1])
-            step = torch.atan2(im, re)
-            count = (step.sum(dim) / (2 * math.pi)).round().abs()
+        def count(total: torch.Tensor, biggest: torch.Tensor) -> torch.Tensor:
             # A loop whose phase jumps by π/2 or more between neighbours is not resolved by the
             # grid (it passes a near-zero: the chord test's business): its count is not used.
-            resolved = step.abs().amax(dim) < math.pi / 2
-            if strict:
-                return torch.where(resolved, count, torch.ones_like(count)).amax(-1)
-            return torch.where(resolved, count, torch.zeros_like(count)).amax(-1)
+            n = (total / (2 * math.pi)).round().abs()
+            resolved = biggest < math.pi / 2
+            return torch.where(resolved, n, torch.ones_like(n) if strict else torch.zeros_like(n)).amax(-1)
 
-        return (winding(d if cols is None else d[:, :, cols], -2) == 0) & (winding(rows, -1) == 0)
+        cl = d if cols is None else d[:, :, cols]
+        st = _steps(cl, -2, wrap=True)  # (B, H, w'): the column loops' phase steps
+        ok_cols = count(st.sum(-2), st.abs().amax(-2)) == 0 if cl.shape[-1] else torch.ones(B, dtype=torch.bool,
+                                                                                           device=d.device)
+        if self.layout != "half":
+            rl = d if rows_idx is None else d[:, rows_idx]
+            st = _steps(rl, -1, wrap=True)
+            return ok_cols & ((count(st.sum(-1), st.abs().amax(-1)) == 0) if rl.shape[1] else True)
+        # A full row r of the half layout is half row r, then the conjugate of half row −r reversed:
+        # its phase steps are those of the two half rows (a conjugated, reversed sequence has the
+        # same steps), joined where the halves meet: at column W/2 (even W) that junction is the
+        # last step of half row −r (column W/2 is Hermitian), at the wrap the first (column 0 is).
+        # For odd W the halves meet between d[r, Wr−1] and conj d[−r, Wr−1]: one more step.
+        H, W, Wr = d.shape[-2], self.grid[1], d.shape[-1]
+        rows = torch.arange(H, device=d.device) if rows_idx is None else rows_idx
+        neg = (-rows) % H
+        st = _steps(d, -1, wrap=False)  # (B, H, Wr − 1), every half row
+        total = st.sum(-1)
+        big = st.abs().amax(-1) if Wr > 1 else torch.zeros_like(total)
+        tot, mx = total[:, rows] + total[:, neg], torch.maximum(big[:, rows], big[:, neg])
+        if W % 2:
+            last = d[:, :, -1]
+            j = torch.atan2(-(last[:, neg].imag * last[:, rows].real + last[:, neg].real * last[:, rows].imag),
+                            last[:, neg].real * last[:, rows].real - last[:, neg].imag * last[:, rows].imag)
+            tot, mx = tot + j, torch.maximum(mx, j.abs())
+        return ok_cols & ((count(tot, mx) == 0) if rows.numel() else True)
 
     def segment(self, start: torch.Tensor, end: torch.Tensor, samples: int = 2,
                 det_start: torch.Tensor | None = None, det_end: torch.Tensor | None = None) -> torch.Tensor:

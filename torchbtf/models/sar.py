@@ -135,6 +135,8 @@ SPREAD_GRID = BAND_GRID  # the density's spread is measured on the band grid (sc
 # -> 0.69 / 0.81 / 1.46 / 0.77 and 0.87 / 0.91 / 1.33 / 0.85 -> 0.87 / 0.89 / 1.34 / 0.85 dB (1e-2:
 # within 0.04 of 1e-3, shrinking further).
 SHRINK_DET = 1e-3
+# The largest lattice (per axis) on which the variance is calibrated: the crop's own up to it.
+CALIBRATION_MAX = 256
 
 
 # ---------------------------------------------------------------------------- params
@@ -443,10 +445,21 @@ def _radial_interp(f: torch.Tensor) -> torch.Tensor:
     return A.index_put_((hi, col), t, accumulate=True)
 
 
+def _radial_lerp(values: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+    """``values (M, K)`` at :data:`RADIAL_NODES` interpolated linearly to ``f``: ``(M, f.numel())``
+    float64, as ``values @ _radial_interp(f)`` by two gathers (no dense ``K × f`` matrix)."""
+    K = len(RADIAL_NODES)
+    pos = ((f.to(torch.float64).flatten() * (2 * RADIAL_RINGS)) - 0.5).clamp_(0, K - 1)
+    lo = pos.floor().long().clamp_(max=K - 2)
+    t = pos.sub_(lo)
+    v = values.to(torch.float64)
+    return torch.lerp(v[:, lo], v[:, lo + 1], t)
+
+
 def _radial_power(gain_db: torch.Tensor, f: torch.Tensor, p: float = 0.5) -> torch.Tensor:
-    """``g^p`` of :func:`radial_gain` (``p = 0.5``: the amplitude), the interpolation as one matmul."""
+    """``g^p`` of :func:`radial_gain` (``p = 0.5``: the amplitude), interpolated in dB (:func:`_radial_lerp`)."""
     g = gain_db.to(torch.float64)
-    v = g.reshape(-1, g.shape[-1]) @ _radial_interp(f)
+    v = _radial_lerp(g.reshape(-1, g.shape[-1]), f)
     return torch.exp(v.mul_(p * math.log(10) / 10)).reshape(*g.shape[:-1], *f.shape)
 
 
@@ -458,10 +471,10 @@ def _abs2(x: torch.Tensor) -> torch.Tensor:
 
 def _colour_matrix(radial: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
     """The matrix factor ``M (B, C, C, *f.shape)`` float64 of ``radial (B, K, C, C)`` at frequencies
-    ``f``: the node matrices interpolated linearly in ``|f|`` (one matmul, :func:`_radial_interp`)."""
+    ``f``: the node matrices interpolated linearly in ``|f|`` (:func:`_radial_lerp`)."""
     B, K, C, _ = radial.shape
     R = radial.to(torch.float64).permute(0, 2, 3, 1).reshape(B * C * C, K)
-    return (R @ _radial_interp(f)).reshape(B, C, C, *f.shape)
+    return _radial_lerp(R, f).reshape(B, C, C, *f.shape)
 
 
 def _radial_matrix(radial: torch.Tensor, basis: torch.Tensor | None, f: torch.Tensor):
@@ -479,6 +492,23 @@ def _radial_matrix(radial: torch.Tensor, basis: torch.Tensor | None, f: torch.Te
     if basis is None:
         return amp
     return basis.to(torch.float64), amp
+
+
+def _radial_abs2(F: torch.Tensor, M: torch.Tensor) -> torch.Tensor:
+    """``|(M F)_ij|²`` for a complex ``F (B, C, C, h, w)`` and a real ``M`` of the same shape.
+
+    The real and imaginary planes of ``M F`` are accumulated separately, each a plain strided
+    multiply-add over ``(h, w)`` (twice as fast as :func:`_apply_radial` then :func:`_abs2`,
+    whose complex-as-real view broadcasts ``M`` over an innermost pair).
+    """
+    X = torch.view_as_real(F)
+    re, im = X[..., 0], X[..., 1]
+    M = M.to(re.dtype)
+    ore, oim = M[:, :, :1] * re[:, None, 0], M[:, :, :1] * im[:, None, 0]
+    for k in range(1, F.shape[1]):
+        ore.addcmul_(M[:, :, k:k + 1], re[:, None, k])
+        oim.addcmul_(M[:, :, k:k + 1], im[:, None, k])
+    return ore.mul_(ore).addcmul_(oim, oim)
 
 
 def _rotate(U: torch.Tensor, F: torch.Tensor, transpose: bool = False) -> torch.Tensor:
@@ -1758,7 +1788,7 @@ class SAREstimator(nn.Module):
         docs/real_textures.md). Pass ``False`` for toroidal samples.
     calibrate : bool
         Set the driving-noise variances so that the implied variance of every plane (from the
-        filter, on the fit lattice up to 128², DC excluded) equals the sample variance of the
+        filter, on the fit lattice up to 256², DC excluded) equals the sample variance of the
         image exactly (:func:`calibrate_variance`); the residual is ``info["calibration_error"]``.
         Where no positive variances achieve it (the filter's colour coupling alone gives a plane
         more than its variance), ``stabilize=True`` shrinks the coefficients until they do
@@ -1988,6 +2018,14 @@ class SAREstimator(nn.Module):
         info["stationary_component"] = [bool(v) for v in component]
         radial = rbasis = power = None
         B, C = z.shape[:2]
+        # The band factor's density and the calibration: on the crop's own lattice (up to
+        # CALIBRATION_MAX), where the sample variance is measured. A density sampled on a coarser
+        # lattice misses its peaks between that lattice's frequencies (a blurred 192² crop's
+        # draws had 0.86x its std when calibrated on 128²).
+        grid = (min(z.shape[-2], CALIBRATION_MAX), min(z.shape[-1], CALIBRATION_MAX))
+        # The band factor and the calibration see the coefficients as stored: a near-unit-root
+        # density moves with their rounding (hubble blur 192², float32: 0.97x the std otherwise).
+        coef = coef.to(x.dtype).to(coef.dtype)
         if band and C > 1 and not _is_diagonal(support) and not colour:
             rbasis = kl_basis(z)[1]  # colour components (luminance, chroma): their own band limits
 
@@ -2128,7 +2166,7 @@ class SAREstimator(nn.Module):
                 if redo.numel():
                     c[redo] = _shrink_each(lambda t: feasible(t, grid, redo), redo.numel(), 1e-3, 8, coef.device)
                 shrink[fb] = shrink[fb] * c
-                coef[fb] = coef[fb] * c[:, None].to(coef.dtype)
+                coef[fb] = (coef[fb] * c[:, None].to(coef.dtype)).to(x.dtype).to(coef.dtype)  # (as stored)
             if failed.any():
                 sigma2 = _residual_variance(coef, eqs, slices).clamp_min(1e-300)
                 s_ls, r_old = sigma2, radial
@@ -2262,7 +2300,7 @@ def _inverse_power(coef: torch.Tensor, support: Support, size, poly: bool = True
     if radial is not None and radial.dim() == 4:  # the colour matrix form: |(M Λ^{-1})_ij|², blocks of rows
 
         def finish_matrix(inv, det=None, rows=slice(None)):
-            return _abs2(_apply_radial(inv, _colour_matrix(radial, _radial_freq((H, W), coef.device, rows))))
+            return _radial_abs2(inv, _colour_matrix(radial, _radial_freq((H, W), coef.device, rows)))
 
         if rotated is not None:
             return finish_matrix(rotated)
