@@ -391,7 +391,7 @@ def test_white_spectrum_has_the_distribution_of_the_fft_of_white_noise():
     assert float((torch.cov(x_odd.reshape(n, 35).T) - torch.eye(35, dtype=torch.float64)).abs().max()) < 0.05
 
 
-def test_random_phase_white_spectrum_is_white_unit_modulus_and_keeps_the_gaussian_phase():
+def test_random_phase_white_spectrum_is_white_and_has_the_root_mean_modulus():
     from torchbtf.models.spectral import white_spectrum
 
     for H, W in ((6, 8), (5, 7)):
@@ -405,11 +405,12 @@ def test_random_phase_white_spectrum_is_white_unit_modulus_and_keeps_the_gaussia
         assert float(((x ** 2).mean((-2, -1)) - 1).abs().max()) < 1e-12  # unit variance in every draw
         cov = torch.cov(x.reshape(n, H * W).T)
         assert float((cov - torch.eye(H * W, dtype=torch.float64)).abs().max()) < 0.05  # white (5 σ)
-        # The interior columns keep the phase of the Gaussian draw of the same generator state.
-        gauss = white_spectrum((n, 1, H, W), torch.float64, generator=torch.Generator().manual_seed(0))
-        inner = slice(1, (W - 1) // 2 + 1)
-        torch.testing.assert_close((e[..., inner] / gauss[..., inner]).angle(),
-                                   torch.zeros_like(e[..., inner].real), atol=1e-9, rtol=0)
+        # Uniform phases: the interior entries' mean phase factor vanishes (5 σ of 1 / sqrt(2n)).
+        inner = e[..., 1:(W - 1) // 2 + 1] / math.sqrt(H * W)
+        assert float(inner.mean(0).abs().max()) < 5 / math.sqrt(2 * n)
+        assert float((inner ** 2).mean(0).abs().max()) < 5 / math.sqrt(2 * n)  # circular: E e^{2iθ} = 0
+        again = white_spectrum((n, 1, H, W), torch.float64, generator=torch.Generator().manual_seed(0), kind="phase")
+        assert torch.equal(e, again)  # same seed, same noise
     with pytest.raises(ValueError, match="noise_kind must be one of"):
         white_spectrum((1, 1, 4, 4), torch.float64, kind="uniform")
     with pytest.raises(ValueError, match="noise_kind must be one of.*'pink'"):

@@ -445,21 +445,10 @@ def _radial_interp(f: torch.Tensor) -> torch.Tensor:
     return A.index_put_((hi, col), t, accumulate=True)
 
 
-def _radial_lerp(values: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
-    """``values (M, K)`` at :data:`RADIAL_NODES` interpolated linearly to ``f``: ``(M, f.numel())``
-    float64, as ``values @ _radial_interp(f)`` by two gathers (no dense ``K × f`` matrix)."""
-    K = len(RADIAL_NODES)
-    pos = ((f.to(torch.float64).flatten() * (2 * RADIAL_RINGS)) - 0.5).clamp_(0, K - 1)
-    lo = pos.floor().long().clamp_(max=K - 2)
-    t = pos.sub_(lo)
-    v = values.to(torch.float64)
-    return torch.lerp(v[:, lo], v[:, lo + 1], t)
-
-
 def _radial_power(gain_db: torch.Tensor, f: torch.Tensor, p: float = 0.5) -> torch.Tensor:
-    """``g^p`` of :func:`radial_gain` (``p = 0.5``: the amplitude), interpolated in dB (:func:`_radial_lerp`)."""
+    """``g^p`` of :func:`radial_gain` (``p = 0.5``: the amplitude), the interpolation as one matmul."""
     g = gain_db.to(torch.float64)
-    v = _radial_lerp(g.reshape(-1, g.shape[-1]), f)
+    v = g.reshape(-1, g.shape[-1]) @ _radial_interp(f)
     return torch.exp(v.mul_(p * math.log(10) / 10)).reshape(*g.shape[:-1], *f.shape)
 
 
@@ -471,10 +460,10 @@ def _abs2(x: torch.Tensor) -> torch.Tensor:
 
 def _colour_matrix(radial: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
     """The matrix factor ``M (B, C, C, *f.shape)`` float64 of ``radial (B, K, C, C)`` at frequencies
-    ``f``: the node matrices interpolated linearly in ``|f|`` (:func:`_radial_lerp`)."""
+    ``f``: the node matrices interpolated linearly in ``|f|`` (one matmul, :func:`_radial_interp`)."""
     B, K, C, _ = radial.shape
     R = radial.to(torch.float64).permute(0, 2, 3, 1).reshape(B * C * C, K)
-    return _radial_lerp(R, f).reshape(B, C, C, *f.shape)
+    return (R @ _radial_interp(f)).reshape(B, C, C, *f.shape)
 
 
 def _radial_matrix(radial: torch.Tensor, basis: torch.Tensor | None, f: torch.Tensor):
@@ -2407,7 +2396,7 @@ class SARSynthesizer(nn.Module):
     noise_kind : {"phase", "gaussian"}
         The drawn white noise (:func:`sar_synthesize`): ``"phase"`` (default), random-phase
         noise, every draw with the model's power spectrum exactly; ``"gaussian"``, the Gaussian
-        SAR field itself. A seed gives the same phases under both.
+        SAR field itself.
 
     Shape:
         ``forward(params, size=(H, W), generator=None)`` → ``(B, C, H, W)`` in params' dtype.

@@ -405,12 +405,12 @@ def white_spectrum(shape, dtype: torch.dtype, device=None, generator: torch.Gene
     made Hermitian along rows, with real self-conjugate entries of variance ``N``: exactly the
     distribution of ``rfft2(randn)``.
 
-    ``kind="phase"``: random-phase noise (Galerne, Gousseau & Morel 2011). The same draw's phase
-    with every entry's modulus set to its root mean power ``sqrt(N)`` (self-conjugate entries
-    ``±sqrt(N)``): white, with the same phases as the Gaussian draw of the same generator state,
-    but a flat periodogram in every draw. A linear filter of it has the filter's power spectrum
-    exactly, so a one-plane field's sample variance is its expected one in every draw; its
-    pixels are Gaussian only asymptotically (a sum of many random-phase cosines).
+    ``kind="phase"``: random-phase noise (Galerne, Gousseau & Morel 2011): independent uniform
+    phases, every entry at the root mean power ``sqrt(N)`` of the Gaussian's (self-conjugate
+    entries ``±sqrt(N)``). White, with a flat periodogram in every draw: a linear filter of it
+    has the filter's power spectrum exactly, so a one-plane field's sample variance is its
+    expected one in every draw; its pixels are Gaussian only asymptotically (a sum of many
+    random-phase cosines).
 
     ``scaled=False`` leaves out the factor ``sqrt(N / 2)`` (callers fold it into a later pass);
     ``std`` replaces that factor by any other (drawn at that scale, no extra pass).
@@ -435,14 +435,14 @@ def _half_spectrum_noise(shape, dtype, device, generator, std: float, explicit: 
     """Worker of :func:`white_spectrum`. ``explicit=False`` leaves columns 0 and W/2 as drawn
     (scaled by sqrt 2) for an inverse real FFT that takes their Hermitian part itself;
     ``None`` leaves them as drawn, unscaled (a :class:`DrawFactor` has the sqrt 2 folded in).
-    ``phase``: random-phase noise; its columns 0 and W/2 are always made Hermitian here (the
-    Hermitian part of a unit-modulus draw is not unit-modulus), divided by sqrt 2 for ``None``."""
+    ``phase``: random-phase noise (:func:`_phase_noise`); its columns 0 and W/2 are always made
+    Hermitian here (the Hermitian part of a unit-modulus draw is not unit-modulus)."""
+    if phase:
+        return _phase_noise(shape, dtype, device, generator, std * math.sqrt(2), explicit)
     B, C, H, W = shape
     Wr = W // 2 + 1
     z = torch.empty(B, C, H, Wr, 2, dtype=dtype, device=device).normal_(0.0, std, generator=generator)
     e = torch.view_as_complex(z)
-    if phase:
-        return _unit_modulus(e, H, W, std * math.sqrt(2), explicit)
     if explicit is None:
         return e
     # Columns 0 and W/2 (even W) in one strided view; each made Hermitian along rows.
@@ -454,13 +454,16 @@ def _half_spectrum_noise(shape, dtype, device, generator, std: float, explicit: 
     return e
 
 
-def _unit_modulus(e: torch.Tensor, H: int, W: int, modulus: float, explicit: bool | None) -> torch.Tensor:
-    """Random-phase noise from a complex Gaussian half spectrum ``e`` (in place): every entry
-    ``modulus · e / |e|``; columns 0 and W/2 Hermitian along rows (rows ``k ≤ H - k`` keep their
-    phase, the others their conjugate's; the self-conjugate entries are ``±modulus``)."""
-    Wr = e.shape[-1]
-    zr = torch.view_as_real(e)
-    zr.div_(e.abs().clamp_min_(torch.finfo(zr.dtype).tiny).unsqueeze(-1)).mul_(modulus)
+def _phase_noise(shape, dtype, device, generator, modulus: float, explicit: bool | None) -> torch.Tensor:
+    """Random-phase half spectrum: ``modulus · exp(iθ)``, θ uniform and independent; columns 0
+    and W/2 Hermitian along rows (rows ``k ≤ H - k`` keep their phase, the others their
+    conjugate's; the self-conjugate entries are ``±modulus``), divided by sqrt 2 for ``explicit=None``.
+    Drawing θ costs a uniform draw and a cos and sin: less than the Gaussian draw alone
+    (24 against 27 ms at 1024²x3, float32, one thread; normalising a Gaussian draw took 41)."""
+    B, C, H, W = shape
+    Wr = W // 2 + 1
+    th = torch.empty(B, C, H, Wr, dtype=dtype, device=device).uniform_(-math.pi, math.pi, generator=generator)
+    e = torch.complex(torch.cos(th).mul_(modulus), torch.sin(th).mul_(modulus))
     cols = e[..., :: Wr - 1] if W % 2 == 0 and Wr > 1 else e[..., :1]
     neg = _neg_rows(H, e.device)
     rows = torch.arange(H, device=e.device)
