@@ -202,3 +202,22 @@ def test_blend_consumes_the_callers_generator_like_one_draw(model):
     model.synthesize(20.0, 45.0, 10.0, 10.0, size=(24, 24), generator=g1, interpolation="blend")
     model.synthesize(20.0, 45.0, 10.0, 10.0, size=(24, 24), generator=g2)
     assert torch.equal(g1.get_state(), g2.get_state())
+
+
+def test_noise_kind_is_kept_by_the_file_and_chooses_the_draw(model, tmp_path):
+    import copy
+
+    from torchbtf.models.spectral import DEFAULT_NOISE
+
+    assert model.noise_kind == DEFAULT_NOISE == "phase"
+    gauss = copy.copy(model)
+    gauss.noise_kind, gauss._multiscale = "gaussian", None  # the same params, Gaussian draws
+    g = lambda: torch.Generator().manual_seed(2)
+    a = model.synthesize(60, 0, 30, 90, size=(40, 40), generator=g())
+    b = gauss.synthesize(60, 0, 30, 90, size=(40, 40), generator=g())
+    assert a.shape == b.shape and not torch.equal(a, b)
+    loaded = BTFSAR.load(gauss.save(tmp_path / "g.npz"))
+    assert loaded.noise_kind == "gaussian"
+    assert torch.equal(loaded.synthesize(60, 0, 30, 90, size=(40, 40), generator=g()), b)
+    with pytest.raises(ValueError, match="noise_kind must be one of"):
+        BTFSAR(noise_kind="blue")

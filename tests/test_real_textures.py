@@ -208,3 +208,26 @@ def test_a_crop_above_128_is_calibrated_on_its_own_lattice(monkeypatch):
     assert float((r - 1).abs().max()) < 0.05, r
     monkeypatch.setattr(sar, "CALIBRATION_MAX", 128)
     assert float(ratio().min()) < 0.9
+
+
+def test_colour_random_phase_draws_have_each_planes_variance_in_every_draw(monkeypatch):
+    # A colour filter mixes the planes' noises: with random phases the cross terms of one draw
+    # left a plane of a blurred coffee crop (variance in few frequencies) at 0.89x the std over
+    # 4 draws. Each plane's draw is scaled to its expected power (spectral.match_plane_power):
+    # the SAR's and ms3's draws have each plane's variance exactly.
+    from torchbtf import MultiscaleModel, factor_model
+    from torchbtf.models import sar
+
+    x = real_texture("coffee", "blur", 96, dtype=torch.float32)
+    sx = x.double().std((-2, -1)).flatten()
+    for model in (factor_model("sar", stabilize=True), MultiscaleModel(levels=3, factor="sar", stabilize=True)):
+        p = model.fit(x)
+        r = torch.stack([model.sample(p, (96, 96), generator=torch.Generator().manual_seed(s)).double().std((-2, -1))
+                         .flatten() for s in range(4)]) / sx
+        torch.testing.assert_close(r, torch.ones_like(r), atol=1e-4, rtol=0)
+    monkeypatch.setattr(sar, "plane_power", lambda F, W: None)  # without the match: a few % off per draw
+    model = factor_model("sar", stabilize=True)
+    p = model.fit(x)
+    r = torch.stack([model.sample(p, (96, 96), generator=torch.Generator().manual_seed(s)).double().std((-2, -1))
+                     .flatten() for s in range(4)]) / sx
+    assert float((r - 1).abs().max()) > 0.05

@@ -289,7 +289,7 @@ def test_draw_factor_has_the_filters_density_and_the_draw_is_that_factor(W, kind
     H = 32
     phase = kind == "phase"
     p = true_params(noncausal_support())
-    syn = SARSynthesizer(draw="cholesky", noise_kind=kind)
+    syn = SARSynthesizer(draw="cholesky", noise_kind=kind, match_power=False)
     F = syn.filter(p, (H, W))
     fac = draw_factor(F, W)
     fused = syn._entry(p, (H, W))[1]  # built inside the filter's block loop: the same factor
@@ -310,7 +310,7 @@ def test_draw_factor_has_the_filters_density_and_the_draw_is_that_factor(W, kind
     z[..., 0, 0] = p.mean
     torch.testing.assert_close(y, torch.fft.irfft2(z, s=(H, W), norm="forward"), atol=1e-12, rtol=0)
     # float32 params: float32 noise, the same factor to float32 rounding.
-    y32 = SARSynthesizer(draw="cholesky", noise_kind=kind)(p.to(torch.float32), (H, W),
+    y32 = SARSynthesizer(draw="cholesky", noise_kind=kind, match_power=False)(p.to(torch.float32), (H, W),
                                                            generator=torch.Generator().manual_seed(3))
     e = _half_spectrum_noise((1, 3, H, W), torch.float32, "cpu", torch.Generator().manual_seed(3),
                              1 / math.sqrt(2 * H * W), explicit=False, phase=phase)

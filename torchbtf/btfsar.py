@@ -29,6 +29,7 @@ import torch
 from .data import sampling
 from .io import atomic_open
 from .models.base import check_size
+from .models.spectral import DEFAULT_NOISE, check_noise_kind
 from .multiscale import MultiscaleModel, MultiscaleParams
 from .support import Support
 
@@ -212,6 +213,11 @@ class BTFSAR:
         default, and the only choice, for CAR and GMRF).
     factor_options : dict, optional
         Further options of the factor estimator (e.g. ``{"stabilize": False}``).
+    noise_kind : {"phase", "gaussian"}, optional
+        The synthesizers' white noise (:func:`torchbtf.models.spectral.white_spectrum`):
+        ``"phase"`` (default) random-phase noise, every synthesized image with its cluster
+        model's power spectrum (and a grey plane's variance) exactly; ``"gaussian"`` the
+        Gaussian field. Saved with the model.
 
     Examples
     --------
@@ -225,7 +231,7 @@ class BTFSAR:
     def __init__(self, n_clusters: int = 20, levels: int = 3, factor: str = "sar", support: Support | None = None,
                  estimator: str = "ls", spectral: str | None = None, bins: int = 32, roller: bool = True,
                  periodic: bool = False, progress: bool = True, factor_options: dict | None = None,
-                 multiscale: str | None = None):
+                 multiscale: str | None = None, noise_kind: str = DEFAULT_NOISE):
         if not isinstance(n_clusters, int) or n_clusters < 1:
             raise ValueError(f"n_clusters must be a positive int, got {n_clusters!r}")
         if not isinstance(levels, int) or levels < 1:
@@ -240,6 +246,7 @@ class BTFSAR:
             raise ValueError(f"multiscale must be 'coherent' (SAR only) or 'independent', got {multiscale!r} "
                              f"with factor {factor!r}")
         self.multiscale = multiscale
+        self.noise_kind = check_noise_kind(noise_kind)
         self.n_clusters, self.levels, self.factor = n_clusters, levels, factor
         self.support, self.estimator, self.spectral, self.bins = support, estimator, spectral, bins
         self.use_roller, self.periodic, self.progress = roller, periodic, progress
@@ -279,7 +286,8 @@ class BTFSAR:
 
     def _model(self) -> MultiscaleModel:
         if self._multiscale is None:
-            syn = {"cache_size": 4 * self.n_clusters * 2} if self.factor == "sar" else None
+            syn = {"cache_size": 4 * self.n_clusters * 2} if self.factor == "sar" else {}
+            syn["noise_kind"] = self.noise_kind
             self._multiscale = MultiscaleModel(self.levels, self.factor, syn, mode=self.multiscale,
                                                **self._estimator_options())
         return self._multiscale
@@ -599,7 +607,7 @@ class BTFSAR:
         tensors, pmeta = self.params.to_state()
         meta = {
             "format": FORMAT, "version": FORMAT_VERSION, "n_clusters": self.n_clusters, "levels": self.levels,
-            "multiscale": self.multiscale,
+            "multiscale": self.multiscale, "noise_kind": self.noise_kind,
             "factor": self.factor, "estimator": self.estimator, "spectral": self.spectral, "bins": self.bins,
             "roller": self.use_roller, "periodic": self.periodic, "encoding": self.encoding,
             "channels": self.channels, "fit_size": list(self.fit_size), "height_scale": list(self.height_scale),
@@ -672,7 +680,8 @@ class BTFSAR:
         m = cls(n_clusters=meta["n_clusters"], levels=meta["levels"], factor=meta["factor"], support=support,
                 estimator=meta["estimator"], spectral=meta["spectral"], bins=meta["bins"], roller=meta["roller"],
                 periodic=meta["periodic"], progress=False,
-                multiscale=meta.get("multiscale", "independent"))  # files before it: the paper's levels
+                multiscale=meta.get("multiscale", "independent"),  # files before it: the paper's levels
+                noise_kind=meta.get("noise_kind", DEFAULT_NOISE))
         tensors = {k[2:]: torch.from_numpy(v.copy()) for k, v in arrays.items() if k.startswith("p:")}
         try:
             m.params = MultiscaleParams.from_state(tensors, meta["params"])

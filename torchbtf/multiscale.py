@@ -720,7 +720,13 @@ class MultiscaleModel:
 
     def filter(self, params: MultiscaleParams, size, skip_levels: int = 0) -> torch.Tensor:
         """The cached coherent synthesis filter of ``params`` at ``size / 2^skip_levels``."""
+        return self._filter_entry(params, size, skip_levels)[0]
+
+    def _filter_entry(self, params: MultiscaleParams, size, skip_levels: int = 0) -> tuple:
+        """``(filter, its planes' power or None)``, cached together (the power for the random-phase
+        draws of a colour filter: :func:`~torchbtf.models.sar.sar_synthesize`)."""
         from .models.sar import _complex_of
+        from .models.spectral import plane_power
 
         levels = params.levels[skip_levels:]
         dtype = _complex_of(levels[0].dtype)
@@ -730,9 +736,15 @@ class MultiscaleModel:
                None if g is None else g.cpu().numpy().tobytes(),
                None if params.scale is None else params.scale.cpu().numpy().tobytes(), skip_levels, dtype,
                str(levels[0].device))
-        return self._cache.fetch(key, lambda: coherent_filter(
-            levels, size, params.crossover, dtype, self.models[skip_levels].synthesizer.tol, params.gains,
-            2 ** skip_levels, params.scale), self.cache_size)
+        syn = self.models[skip_levels].synthesizer
+        phase = syn.noise_kind == "phase" and getattr(syn, "match_power", True)
+
+        def build():
+            F = coherent_filter(levels, size, params.crossover, dtype, self.models[skip_levels].synthesizer.tol,
+                                params.gains, 2 ** skip_levels, params.scale)
+            return F, plane_power(F, size[1]) if phase and F.dim() == 5 else None
+
+        return self._cache.fetch(key, build, self.cache_size)
 
     def sample_bands(self, params: MultiscaleParams, size, generator: torch.Generator | None = None,
                      skip_levels: int = 0) -> list[torch.Tensor]:
@@ -762,8 +774,9 @@ class MultiscaleModel:
         p = params.levels[skip_levels]
         if p.basis is not None:  # the blended filter acts on the colour planes themselves
             p = dataclasses.replace(p, basis=None)
-        return sar_synthesize(p, out, generator, filt=self.filter(params, out, skip_levels),
-                              noise_kind=self.models[skip_levels].synthesizer.noise_kind)
+        F, power = self._filter_entry(params, out, skip_levels)
+        return sar_synthesize(p, out, generator, filt=F, noise_kind=self.models[skip_levels].synthesizer.noise_kind,
+                              power=power)
 
     def clear_cache(self) -> None:
         self._cache.clear()

@@ -99,6 +99,8 @@ class _ParamsSource:
             kw = {"cache_size": max(8, B)} if "cache_size" in sig else {}
             if "draw" in sig:  # the SAR's Cholesky draw: a one-time factorisation, cheaper samples
                 kw["draw"] = "cholesky"
+            if "match_power" in sig:  # a training set needs the expected spectrum exact, not each draw's power
+                kw["match_power"] = False
             synthesizer = cls(**kw)
         elif not callable(synthesizer):
             raise TypeError(f"synthesizer must be callable (an nn.Module), got {type(synthesizer).__name__}")

@@ -52,8 +52,10 @@ from .spectral import (
     kl_basis,
     kl_forward,
     kl_inverse,
+    match_plane_power,
     moisan_crop_density,
     periodic_component,
+    plane_power,
 )
 from .spectral import half_weights as _half_weights
 
@@ -1104,7 +1106,8 @@ def draw_factor(filt: torch.Tensor, W: int, row_block: int | None = None) -> Dra
 def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = None,
                    filt: torch.Tensor | None = None, noise: torch.Tensor | None = None,
                    tol: float = DEFAULT_TOL, zero_mean: bool = True,
-                   factor: DrawFactor | None = None, noise_kind: str = DEFAULT_NOISE) -> torch.Tensor:
+                   factor: DrawFactor | None = None, noise_kind: str = DEFAULT_NOISE,
+                   power: torch.Tensor | None = None) -> torch.Tensor:
     """Draw one field per batch entry: ``Y = IDFT(F_t · DFT(ε)) + mean`` (functional core).
 
     ``zero_mean=True`` drops the DC noise term, so the field's spatial mean is exactly
@@ -1117,7 +1120,10 @@ def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = 
     one exactly: no draw-to-draw scatter of the power (measured on 8 real textures at 96², median
     spectrum distance to the exemplar 0.87 → 0.53 dB native, docs/real_textures.md).
     ``"gaussian"``: the Gaussian field (the SAR model's own law), whose periodogram scatters
-    as an exponential variable around the density at every frequency.
+    as an exponential variable around the density at every frequency. ``power`` (random-phase
+    draws of a colour filter, :func:`~torchbtf.models.spectral.plane_power` of ``filt``): each
+    plane's draw is scaled to that power (:func:`~torchbtf.models.spectral.match_plane_power`;
+    the colour coupling's cross terms otherwise leave a plane a few % off in one draw).
 
     Shape:
         returns ``(B, C, H, W)`` in ``params.dtype``; ``noise`` (optional) is the white unit
@@ -1161,6 +1167,8 @@ def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = 
         y = filt[:, :, 0] * e[:, 0:1]
         for j in range(1, C):
             y.addcmul_(filt[:, :, j], e[:, j:j + 1])
+    if phase and power is not None and noise is None and params.basis is None and C > 1:
+        match_plane_power(y, power / (H * W), W)  # (the half spectrum here is the DFT over N: norm="forward")
     # The mean enters as the DC term (a constant field), not as an extra pass over the output;
     # zero_mean drops the noise's DC term.
     mean = params.mean if params.basis is None else torch.zeros_like(params.mean)
@@ -2397,6 +2405,14 @@ class SARSynthesizer(nn.Module):
         The drawn white noise (:func:`sar_synthesize`): ``"phase"`` (default), random-phase
         noise, every draw with the model's power spectrum exactly; ``"gaussian"``, the Gaussian
         SAR field itself.
+    match_power : bool
+        Random-phase draws of a colour filter: scale each plane of every draw to its expected
+        power (:func:`~torchbtf.models.spectral.match_plane_power`), so every draw has each
+        plane's variance exactly (default). The scalar depends on the draw, which biases the
+        expected spectrum per frequency slightly on small grids (measured on a 3-plane fit:
+        +2.5-3 % per bin on average at 48², +0.1 % at 96²); ``False`` keeps the expected
+        spectrum exact (what :class:`~torchbtf.data.TextureStream` uses) and leaves each plane's
+        power a few % off per draw where it sits in few frequencies.
 
     Shape:
         ``forward(params, size=(H, W), generator=None)`` → ``(B, C, H, W)`` in params' dtype.
@@ -2410,13 +2426,14 @@ class SARSynthesizer(nn.Module):
     """
 
     def __init__(self, tol: float = DEFAULT_TOL / 100, cache_size: int = 8, zero_mean: bool = True,
-                 draw: str = "filter", noise_kind: str = DEFAULT_NOISE):
+                 draw: str = "filter", noise_kind: str = DEFAULT_NOISE, match_power: bool = True):
         super().__init__()
         _check_positive("tol", tol, zero=True)
         if draw not in ("filter", "cholesky"):
             raise ValueError(f"draw must be 'filter' or 'cholesky', got {draw!r}")
         self.draw = draw
         self.noise_kind = check_noise_kind(noise_kind)
+        self.match_power = bool(match_power)
         self.tol = float(tol)
         self.zero_mean = bool(zero_mean)
         self.cache_size = int(cache_size)
@@ -2454,12 +2471,18 @@ class SARSynthesizer(nn.Module):
         return self._entry(params, check_size(size))[0]
 
     def _entry(self, params: SARParams, size) -> tuple:
-        """``(filter, its draw factor or None)``, cached together."""
+        """``(filter, its draw factor or None, its planes' power or None)``, cached together
+        (the power for random-phase draws of a colour filter, :func:`sar_synthesize`)."""
         dtype = _complex_of(params.coef.dtype)
         key = self._content_key(params, size, dtype)
-        if self.draw == "cholesky":
-            return self._cache.fetch(key, lambda: sar_filter(params, size, dtype, self.tol, factor=True), self.cache_size)
-        return self._cache.fetch(key, lambda: (sar_filter(params, size, dtype, self.tol), None), self.cache_size)
+
+        def build():
+            F, fac = sar_filter(params, size, dtype, self.tol, factor=True) if self.draw == "cholesky" else (
+                sar_filter(params, size, dtype, self.tol), None)
+            power = plane_power(F, size[1]) if self.noise_kind == "phase" and self.match_power and F.dim() == 5 else None
+            return F, fac, power
+
+        return self._cache.fetch(key, build, self.cache_size)
 
     def clear_cache(self) -> None:
         self._cache.clear()
@@ -2470,6 +2493,6 @@ class SARSynthesizer(nn.Module):
         if not isinstance(params, SARParams):
             raise TypeError(f"expected SARParams, got {type(params).__name__}")
         size = check_size(size)
-        F, factor = self._entry(params, size)
+        F, factor, power = self._entry(params, size)
         return sar_synthesize(params, size, generator, filt=F, noise=noise, zero_mean=self.zero_mean, factor=factor,
-                              noise_kind=self.noise_kind)
+                              noise_kind=self.noise_kind, power=power)

@@ -21,9 +21,11 @@ __all__ = [
     "kl_basis",
     "kl_forward",
     "kl_inverse",
+    "match_plane_power",
     "moisan_crop_density",
     "periodic_component",
     "periodic_spectrum",
+    "plane_power",
     "white_spectrum",
 ]
 
@@ -475,3 +477,31 @@ def _phase_noise(shape, dtype, device, generator, modulus: float, explicit: bool
         herm = herm * (1 / math.sqrt(2))
     cols.copy_(herm)
     return e
+
+
+def plane_power(filt: torch.Tensor, W: int) -> torch.Tensor:
+    """The power each output plane of a colour filter receives from unit white noise, DC
+    excluded: ``Σ_t Σ_j |F_cj(t)|²`` over the full grid, float64 ``(B, C)`` (the half grid's
+    columns weighted by :func:`half_weights`). Shape: ``filt (B, C, C, H, W // 2 + 1)``."""
+    r = torch.view_as_real(filt)
+    a = torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1]).sum(2).to(torch.float64)  # (B, C, H, Wr)
+    a[..., 0, 0] = 0
+    return (a.sum(-2) * half_weights(W, filt.device)).sum(-1)
+
+
+def match_plane_power(y: torch.Tensor, power: torch.Tensor, W: int) -> torch.Tensor:
+    """Scale each plane of a half spectrum ``y (B, C, H, W // 2 + 1)`` (in place) so that its
+    power, DC excluded, is ``power (B, C)`` (:func:`plane_power` of the filter that drew it).
+
+    Random-phase noise gives a one-plane field its expected power exactly; a colour filter
+    mixes the planes' noises, and the cross terms of one draw leave each plane's power off by
+    a few % where it sits in few frequencies (a blurred coffee crop: 4-draw std 0.89x). One
+    scalar per plane and draw removes that, keeping the draw's spectral shape and phases.
+    """
+    r = torch.view_as_real(y)
+    a = torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1])
+    got = (a.sum(-2, dtype=torch.float64) * half_weights(W, y.device)).sum(-1) - a[..., 0, 0].to(torch.float64)
+    scale = (power.to(torch.float64) / got.clamp_min(1e-300)).sqrt()
+    scale = torch.where(power > 0, scale, torch.ones_like(scale)).to(r.dtype)
+    return y.mul_(scale[..., None, None])
+
