@@ -499,8 +499,12 @@ def match_plane_power(y: torch.Tensor, power: torch.Tensor, W: int) -> torch.Ten
     scalar per plane and draw removes that, keeping the draw's spectral shape and phases.
     """
     r = torch.view_as_real(y)
-    a = torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1])
-    got = (a.sum(-2, dtype=torch.float64) * half_weights(W, y.device)).sum(-1) - a[..., 0, 0].to(torch.float64)
+    # Σ w |y|² without a temporary: twice the whole half grid, less the self-conjugate columns once, less DC.
+    got = 2 * torch.linalg.vector_norm(r, dim=(-3, -2, -1), dtype=torch.float64) ** 2
+    got -= torch.linalg.vector_norm(r[..., 0, :], dim=(-2, -1), dtype=torch.float64) ** 2
+    if W % 2 == 0 and y.shape[-1] > 1:
+        got -= torch.linalg.vector_norm(r[..., -1, :], dim=(-2, -1), dtype=torch.float64) ** 2
+    got -= r[..., 0, 0, :].to(torch.float64).square().sum(-1)
     scale = (power.to(torch.float64) / got.clamp_min(1e-300)).sqrt()
     scale = torch.where(power > 0, scale, torch.ones_like(scale)).to(r.dtype)
     return y.mul_(scale[..., None, None])
