@@ -9,12 +9,13 @@ Gaussian blur σ = 1.5 px, JPEG quality 60; all re-quantised to 8 bits), are fit
 - ``car``, ``gmrf``: :class:`torchbtf.CAREstimator` / :class:`torchbtf.GMRFEstimator`
   with their defaults (``stabilize=True``),
 
-and synthesized at the exemplar's size with 4 seeds. Per case it measures:
+and synthesized at the exemplar's size with 4 seeds (their synthesizers' defaults: random-phase
+noise, ``noise_kind="phase"``). Per case it measures:
 
 - **std ratio**: per plane (RGB, or grey), the synthesis std over the exemplar's, mean over the
   seeds; a case's figure is its worst plane (the one farthest from 1); also counted over 32
-  seeds (the same seeds 0, 1, ... in every case: 4 draws of a field whose power sits in a few
-  low frequencies spread by 5-10 %, and the shared draws move all textures together);
+  seeds (the same seeds 0, 1, ... in every case; with Gaussian draws, 4 draws of a field whose
+  power sits in a few low frequencies spread by 5-10 %);
 - **spec** [dB], **W1** [Lab], **ΔE**: :mod:`torchbtf.metrics` distances to the exemplar,
   mean over the seeds;
 - **spec⊂** [dB]: the same distance for the central exemplar-sized crop of a synthesis 4× the
@@ -326,7 +327,9 @@ def _before() -> list[str]:
 
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
-NOTES = (("Fifth round: concentrated densities, and the coherent multiscale default", DOCS / "real_textures_spread.md"),
+NOTES = (("Sixth round: random-phase draws, the CAR's variance target, calibration on the crop's lattice",
+          DOCS / "real_textures_phase.md"),
+         ("Fifth round: concentrated densities, and the coherent multiscale default", DOCS / "real_textures_spread.md"),
          ("Fourth round: the crop's Moisan spectrum as the band fits' target", DOCS / "real_textures_moisan.md"),
          ("Third round: the SAR's colour matrix band factor", DOCS / "real_textures_colour_band.md"),
          ("Second round: CAR, GMRF, ms3, the references", DOCS / "real_textures_round2.md"),
