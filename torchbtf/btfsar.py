@@ -217,7 +217,9 @@ class BTFSAR:
         The synthesizers' white noise (:func:`torchbtf.models.spectral.white_spectrum`):
         ``"phase"`` (default) random-phase noise, every synthesized image with its cluster
         model's power spectrum (and a grey plane's variance) exactly; ``"gaussian"`` the
-        Gaussian field. Saved with the model.
+        Gaussian field. Saved with the model (files saved before this option load with the
+        default). Colour planes are matched to their expected power in every draw
+        (:class:`~torchbtf.models.sar.SARSynthesizer` ``match_power``).
 
     Examples
     --------

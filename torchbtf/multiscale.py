@@ -737,14 +737,15 @@ class MultiscaleModel:
                None if params.scale is None else params.scale.cpu().numpy().tobytes(), skip_levels, dtype,
                str(levels[0].device))
         syn = self.models[skip_levels].synthesizer
-        phase = syn.noise_kind == "phase" and getattr(syn, "match_power", True)
 
         def build():
-            F = coherent_filter(levels, size, params.crossover, dtype, self.models[skip_levels].synthesizer.tol,
-                                params.gains, 2 ** skip_levels, params.scale)
-            return F, plane_power(F, size[1]) if phase and F.dim() == 5 else None
+            F = coherent_filter(levels, size, params.crossover, dtype, syn.tol, params.gains, 2 ** skip_levels,
+                                params.scale)
+            return F, plane_power(F, size[1]) if F.dim() == 5 else None
 
-        return self._cache.fetch(key, build, self.cache_size)
+        F, power = self._cache.fetch(key, build, self.cache_size)
+        # (gated here: the cache is keyed by the params only)
+        return F, power if syn.noise_kind == "phase" and getattr(syn, "match_power", True) else None
 
     def sample_bands(self, params: MultiscaleParams, size, generator: torch.Generator | None = None,
                      skip_levels: int = 0) -> list[torch.Tensor]:

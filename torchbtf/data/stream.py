@@ -16,7 +16,10 @@ workers is exactly the sequence, each index once.
 Synthesis reuses one synthesizer per model, whose filter cache holds every params entry (for
 SAR: after the first sample of an entry a draw is the noise, drawn directly in the DFT
 domain, the triangular Cholesky factor of the entry's cross-spectral density applied in place,
-``SARSynthesizer(draw="cholesky")``, and one inverse FFT). Samples are drawn one at a time: at
+and one inverse FFT: ``SARSynthesizer(draw="cholesky", match_power=False)``, random-phase noise
+whose expected spectrum is exact per frequency, each draw's colour planes not rescaled; a whole
+material model's samples are its own ``synthesize``, with that model's noise options). Samples
+are drawn one at a time: at
 256² a batched FFT of several samples was measured slower per sample than single ones on the
 development CPU (the batch no longer fits the cache), and per-sample generators keep the
 content independent of batching.

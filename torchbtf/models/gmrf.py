@@ -550,7 +550,7 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
             f"GMRF params of batch entry {b} are invalid at size {H}x{W}: min_ω (1 − 2 Σ a_s cos ω·s) = "
             f"{float(mn[b]):.3g} < tolerance {tol:g}")
     filt = (params.sigma2.to(torch.float64)[..., None, None] / den).sqrt().to(dt)
-    if noise is None and check_noise_kind(noise_kind) == "phase":
+    if check_noise_kind(noise_kind) == "phase" and noise is None:
         Z = white_spectrum((B, C, H, W), dt, dev, generator, kind="phase") * filt
     else:
         if noise is None:

@@ -964,7 +964,8 @@ class DrawFactor(NamedTuple):
 
     ``L = U D`` (``U`` unit lower triangular, ``D`` real positive diagonal) is the Cholesky
     factor of the field's cross-spectral density ``F F^H``. White complex Gaussian noise is
-    invariant under a unitary map, so ``L ε̂`` and ``F ε̂`` are the same random field: the
+    invariant under a unitary map, so ``L ε̂`` and ``F ε̂`` are the same random field (for
+    random-phase noise only their second moments agree: plane 0 of ``L ε̂`` has its power exactly): the
     draw costs one real scale and ``C (C - 1) / 2`` complex multiply-adds per frequency
     instead of ``C²`` complex multiply-adds (measured 0.19 → 0.11 ms at 256²×3, 1 thread). A given noise
     is *not* mapped to the same field as by ``F`` (which is the SAR recursion's response):
@@ -2022,7 +2023,9 @@ class SAREstimator(nn.Module):
         grid = (min(z.shape[-2], CALIBRATION_MAX), min(z.shape[-1], CALIBRATION_MAX))
         # The band factor and the calibration see the coefficients as stored: a near-unit-root
         # density moves with their rounding (hubble blur 192², float32: 0.97x the std otherwise).
-        coef = coef.to(x.dtype).to(coef.dtype)
+        if x.dtype != torch.float64:
+            coef = coef.to(x.dtype).to(coef.dtype)
+            inv_band = None  # (of the unrounded coefficients)
         if band and C > 1 and not _is_diagonal(support) and not colour:
             rbasis = kl_basis(z)[1]  # colour components (luminance, chroma): their own band limits
 
@@ -2479,8 +2482,7 @@ class SARSynthesizer(nn.Module):
         def build():
             F, fac = sar_filter(params, size, dtype, self.tol, factor=True) if self.draw == "cholesky" else (
                 sar_filter(params, size, dtype, self.tol), None)
-            power = plane_power(F, size[1]) if self.noise_kind == "phase" and self.match_power and F.dim() == 5 else None
-            return F, fac, power
+            return F, fac, plane_power(F, size[1]) if F.dim() == 5 else None  # (one pass over F, at build)
 
         return self._cache.fetch(key, build, self.cache_size)
 
@@ -2494,5 +2496,6 @@ class SARSynthesizer(nn.Module):
             raise TypeError(f"expected SARParams, got {type(params).__name__}")
         size = check_size(size)
         F, factor, power = self._entry(params, size)
+        power = power if self.match_power else None  # (gated here: the cache is keyed by the params only)
         return sar_synthesize(params, size, generator, filt=F, noise=noise, zero_mean=self.zero_mean, factor=factor,
                               noise_kind=self.noise_kind, power=power)
