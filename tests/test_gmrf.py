@@ -253,3 +253,22 @@ def test_random_phase_draws_have_the_models_spectrum_in_every_draw():
     assert 0.7 < float(ratio.std()) < 1.3  # an exponential variable's std is its mean, 1
     with pytest.raises(ValueError, match="noise_kind"):
         gmrf_synthesize(p, (8, 8), noise_kind="poisson")
+
+
+def test_colour_random_phase_draws_have_each_planes_variance():
+    """GMRF's KL planes are mixed by the colour band factor and the KL basis: with random
+    phases each colour plane of a draw is scaled to its expected power (match_power, default),
+    so every draw has each plane's calibrated variance at the crop's size; without it a few %
+    off on a blurred coffee crop (variance in few frequencies)."""
+    from torchbtf.textures import real_texture
+
+    x = real_texture("coffee", "blur", 64, dtype=F64)
+    p = GMRFEstimator(stabilize=True)(x)
+    sx = x.std((-2, -1)).flatten()
+    for match, check in ((True, lambda r: float((r - 1).abs().max()) < 1e-6), (False, lambda r: float((r - 1).abs().max()) > 0.01)):
+        syn = GMRFSynthesizer(match_power=match)
+        r = torch.stack([syn(p, (64, 64), generator=torch.Generator().manual_seed(s)).std((-2, -1)).flatten()
+                         for s in range(4)]) / sx
+        assert check(r), (match, r)
+    y = GMRFSynthesizer()(p, (64, 64), generator=torch.Generator().manual_seed(0))
+    torch.testing.assert_close(y.mean((-2, -1)), p.mean, rtol=0, atol=1e-12)

@@ -46,6 +46,7 @@ from .spectral import (
     kl_basis,
     kl_forward,
     kl_inverse,
+    match_plane_power,
     white_spectrum,
 )
 
@@ -520,7 +521,7 @@ def _colour_scale(radial: torch.Tensor, coef: torch.Tensor, sigma2: torch.Tensor
 # ---------------------------------------------------------------------------- synthesis
 def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None = None,
                     tol: float = DEFAULT_TOL / 10, noise: torch.Tensor | None = None,
-                    noise_kind: str = DEFAULT_NOISE) -> torch.Tensor:
+                    noise_kind: str = DEFAULT_NOISE, match_power: bool = True) -> torch.Tensor:
     """Draw one GMRF field per batch entry on the ``H × W`` torus by FFT (functional core).
 
     ``Y = IFFT(sqrt(S) · FFT(ε)) `` per decorrelated plane (the DC term dropped: the field's mean
@@ -528,7 +529,10 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
 
     ``noise_kind`` (drawn noise only): ``"phase"`` (default) random-phase noise
     (:func:`~torchbtf.models.spectral.white_spectrum`: every draw has the model's power spectrum),
-    ``"gaussian"`` the Gaussian field (``rfft2`` of ``randn``).
+    ``"gaussian"`` the Gaussian field (``rfft2`` of ``randn``). ``match_power`` (random phases,
+    colour): each colour plane of a draw scaled to its expected power, as
+    :class:`~torchbtf.models.sar.SARSynthesizer`'s ``match_power`` (the KL planes' mixing
+    otherwise leaves a plane a few % off in one draw).
 
     Shape:
         returns ``(B, C, H, W)`` in ``params.dtype``; ``noise`` (optional) is the white unit
@@ -562,6 +566,20 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
     M = _band_matrix(params.radial, (H, W))
     if M is not None:  # the colour band-limit factor mixes the KL planes per frequency
         Z = torch.einsum("bhwij,bjhw->bihw", M.to(Z.real.dtype).to(Z.dtype), Z)
+    if match_power and noise is None and noise_kind == "phase" and C > 1 and (M is not None or params.basis is not None):
+        # Random phases: each colour plane of the draw scaled to its expected power (as the SAR's,
+        # spectral.match_plane_power), in the colour planes themselves.
+        G = M if M is not None else torch.eye(C, dtype=torch.float64, device=dev).expand(B, H, W // 2 + 1, C, C)
+        if params.basis is not None:
+            U = params.basis.to(torch.float64)
+            G = torch.einsum("bcd,bhwde->bhwce", U, G.to(torch.float64))
+            Z = torch.einsum("bcd,bdhw->bchw", U.to(Z.real.dtype).to(Z.dtype), Z)
+        f2 = (filt.to(torch.float64) ** 2).permute(0, 2, 3, 1)  # (B, h, w, C): the KL planes' densities
+        f2[:, 0, 0] = 0
+        dens = torch.einsum("bhwck,bhwk->bchw", G.to(torch.float64) ** 2, f2)
+        power = (dens.sum(-2) * half_weights(W, dev)).sum(-1) * (H * W)
+        match_plane_power(Z, power, W)
+        return torch.fft.irfft2(Z, s=(H, W)) + params.mean.to(dt)[..., None, None]
     z = torch.fft.irfft2(Z, s=(H, W))
     if params.basis is not None:
         return kl_inverse(z, params.mean, params.basis)
@@ -577,6 +595,8 @@ class GMRFSynthesizer(nn.Module):
         Validity tolerance on the spectral denominator at the output grid's frequencies.
     noise_kind : {"phase", "gaussian"}
         The drawn white noise (:func:`gmrf_synthesize`); ``"phase"`` by default.
+    match_power : bool
+        Random-phase colour draws: each plane scaled to its expected power (:func:`gmrf_synthesize`).
 
     Shape:
         ``forward(params, size=(H, W), generator=None)`` → ``(B, C, H, W)`` in params' dtype.
@@ -588,16 +608,17 @@ class GMRFSynthesizer(nn.Module):
     torch.Size([1, 3, 64, 48])
     """
 
-    def __init__(self, tol: float = DEFAULT_TOL / 10, noise_kind: str = DEFAULT_NOISE):
+    def __init__(self, tol: float = DEFAULT_TOL / 10, noise_kind: str = DEFAULT_NOISE, match_power: bool = True):
         super().__init__()
         self.tol = float(tol)
         self.noise_kind = check_noise_kind(noise_kind)
+        self.match_power = bool(match_power)
 
     def forward(self, params: GMRFParams, size=(256, 256), generator: torch.Generator | None = None,
                 noise: torch.Tensor | None = None) -> torch.Tensor:
         if not isinstance(params, GMRFParams):
             raise TypeError(f"expected GMRFParams, got {type(params).__name__}")
-        return gmrf_synthesize(params, size, generator, self.tol, noise, self.noise_kind)
+        return gmrf_synthesize(params, size, generator, self.tol, noise, self.noise_kind, self.match_power)
 
     def extra_repr(self) -> str:
         return f"tol={self.tol:g}, noise_kind={self.noise_kind!r}"
