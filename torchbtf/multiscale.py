@@ -744,8 +744,9 @@ class MultiscaleModel:
             return F, plane_power(F, size[1]) if F.dim() == 5 else None
 
         F, power = self._cache.fetch(key, build, self.cache_size)
-        # (gated here: the cache is keyed by the params only)
-        return F, power if syn.noise_kind == "phase" and getattr(syn, "match_power", True) else None
+        # (gated here, as SARSynthesizer's: the cache is keyed by the params only; sar_synthesize
+        # uses it for random-phase draws only)
+        return F, power if getattr(syn, "match_power", True) else None
 
     def sample_bands(self, params: MultiscaleParams, size, generator: torch.Generator | None = None,
                      skip_levels: int = 0) -> list[torch.Tensor]:

@@ -47,6 +47,7 @@ from .spectral import (
     kl_forward,
     kl_inverse,
     match_plane_power,
+    plane_power,
     white_spectrum,
 )
 
@@ -554,7 +555,8 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
             f"GMRF params of batch entry {b} are invalid at size {H}x{W}: min_ω (1 − 2 Σ a_s cos ω·s) = "
             f"{float(mn[b]):.3g} < tolerance {tol:g}")
     filt = (params.sigma2.to(torch.float64)[..., None, None] / den).sqrt().to(dt)
-    if check_noise_kind(noise_kind) == "phase" and noise is None:
+    phase = check_noise_kind(noise_kind) == "phase" and noise is None
+    if phase:
         Z = white_spectrum((B, C, H, W), dt, dev, generator, kind="phase") * filt
     else:
         if noise is None:
@@ -566,19 +568,17 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
     M = _band_matrix(params.radial, (H, W))
     if M is not None:  # the colour band-limit factor mixes the KL planes per frequency
         Z = torch.einsum("bhwij,bjhw->bihw", M.to(Z.real.dtype).to(Z.dtype), Z)
-    if match_power and noise is None and noise_kind == "phase" and C > 1 and (M is not None or params.basis is not None):
+    if match_power and phase and C > 1 and (M is not None or params.basis is not None):
         # Random phases: each colour plane of the draw scaled to its expected power (as the SAR's,
-        # spectral.match_plane_power), in the colour planes themselves.
-        G = M if M is not None else torch.eye(C, dtype=torch.float64, device=dev).expand(B, H, W // 2 + 1, C, C)
+        # spectral.match_plane_power), in the colour planes themselves: their filter is U M diag(filt).
+        F = filt.to(torch.float64)[:, None]  # (B, 1, C, h, w)
+        if M is not None:
+            F = M.to(torch.float64).permute(0, 3, 4, 1, 2) * F
         if params.basis is not None:
             U = params.basis.to(torch.float64)
-            G = torch.einsum("bcd,bhwde->bhwce", U, G.to(torch.float64))
+            F = torch.einsum("bcd,bdkhw->bckhw", U, F) if F.shape[1] > 1 else U[..., None, None] * F
             Z = torch.einsum("bcd,bdhw->bchw", U.to(Z.real.dtype).to(Z.dtype), Z)
-        f2 = (filt.to(torch.float64) ** 2).permute(0, 2, 3, 1)  # (B, h, w, C): the KL planes' densities
-        f2[:, 0, 0] = 0
-        dens = torch.einsum("bhwck,bhwk->bchw", G.to(torch.float64) ** 2, f2)
-        power = (dens.sum(-2) * half_weights(W, dev)).sum(-1) * (H * W)
-        match_plane_power(Z, power, W)
+        match_plane_power(Z, plane_power(F, W) * (H * W), W)  # (|Z|² of unit noise: N per frequency)
         return torch.fft.irfft2(Z, s=(H, W)) + params.mean.to(dt)[..., None, None]
     z = torch.fft.irfft2(Z, s=(H, W))
     if params.basis is not None:

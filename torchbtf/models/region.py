@@ -381,8 +381,7 @@ class StationaryRegion:
         tot, mx = total[:, rows] + total[:, neg], torch.maximum(big[:, rows], big[:, neg])
         if W % 2:
             last = d[:, :, -1]
-            j = torch.atan2(-(last[:, neg].imag * last[:, rows].real + last[:, neg].real * last[:, rows].imag),
-                            last[:, neg].real * last[:, rows].real - last[:, neg].imag * last[:, rows].imag)
+            j = _steps(torch.stack([last[:, rows], last[:, neg].conj()], -1), -1, wrap=False)[..., 0]
             tot, mx = tot + j, torch.maximum(mx, j.abs())
         return ok_cols & ((count(tot, mx) == 0) if rows.numel() else True)
 

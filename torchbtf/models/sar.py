@@ -1119,7 +1119,7 @@ def sar_synthesize(params: SARParams, size, generator: torch.Generator | None = 
     random-phase noise, so every draw's periodogram is the model's density on the output grid
     and a one-plane field's (or a diagonal model's planes') sample variance is the calibrated
     one exactly: no draw-to-draw scatter of the power (measured on 8 real textures at 96², median
-    spectrum distance to the exemplar 0.87 → 0.53 dB native, docs/real_textures.md).
+    spectrum distance to the exemplar 0.87 → 0.65 dB native, with ``power``; docs/real_textures.md).
     ``"gaussian"``: the Gaussian field (the SAR model's own law), whose periodogram scatters
     as an exponential variable around the density at every frequency. ``power`` (random-phase
     draws of a colour filter, :func:`~torchbtf.models.spectral.plane_power` of ``filt``): each

@@ -29,9 +29,9 @@ __all__ = [
     "white_spectrum",
 ]
 
-# The synthesizers' white noise (:func:`white_spectrum`): "phase" keeps the Gaussian draw's phase
-# and gives every frequency its expected modulus (random-phase noise: each draw has the model's
-# power spectrum and, for one plane, its variance exactly); "gaussian" is the Gaussian field.
+# The synthesizers' white noise (:func:`white_spectrum`): "phase" gives every frequency its root
+# mean power and a uniform phase (random-phase noise: each draw has the model's power spectrum and,
+# for one plane, its variance exactly); "gaussian" is the Gaussian field.
 NOISE_KINDS = ("phase", "gaussian")
 DEFAULT_NOISE = "phase"
 
@@ -482,9 +482,14 @@ def _phase_noise(shape, dtype, device, generator, modulus: float, explicit: bool
 def plane_power(filt: torch.Tensor, W: int) -> torch.Tensor:
     """The power each output plane of a colour filter receives from unit white noise, DC
     excluded: ``Σ_t Σ_j |F_cj(t)|²`` over the full grid, float64 ``(B, C)`` (the half grid's
-    columns weighted by :func:`half_weights`). Shape: ``filt (B, C, C, H, W // 2 + 1)``."""
-    r = torch.view_as_real(filt)
-    a = torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1]).sum(2).to(torch.float64)  # (B, C, H, Wr)
+    columns weighted by :func:`half_weights`). Shape: ``filt (B, C, C, H, W // 2 + 1)``, complex
+    or real."""
+    if filt.is_complex():
+        r = torch.view_as_real(filt)
+        a = torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1])
+    else:
+        a = filt.square()
+    a = a.sum(2).to(torch.float64)  # (B, C, H, Wr)
     a[..., 0, 0] = 0
     return (a.sum(-2) * half_weights(W, filt.device)).sum(-1)
 
