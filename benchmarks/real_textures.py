@@ -327,7 +327,8 @@ def _before() -> list[str]:
 
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
-NOTES = (("Sixth round: random-phase draws, the CAR's variance target, calibration on the crop's lattice",
+NOTES = (("Seventh round: the 256² fit's time", DOCS / "real_textures_speed.md"),
+         ("Sixth round: random-phase draws, the CAR's variance target, calibration on the crop's lattice",
           DOCS / "real_textures_phase.md"),
          ("Fifth round: concentrated densities, and the coherent multiscale default", DOCS / "real_textures_spread.md"),
          ("Fourth round: the crop's Moisan spectrum as the band fits' target", DOCS / "real_textures_moisan.md"),

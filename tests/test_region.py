@@ -96,6 +96,46 @@ def test_fast_winding_agrees_with_the_phases():
     assert torch.equal(fast, exact) and not bool(fast.all()) and bool(fast.any())
 
 
+def _reference_windings(full: torch.Tensor, strict: bool) -> torch.Tensor:
+    """Independent reference: per image, every row and column loop of the full grid ``(B, H, W)``
+    by its phase steps ``angle(v[k+1] / v[k])`` (torch.angle), unresolved loops (a step of π/2
+    or more) failing only when ``strict``."""
+    out = []
+    for v in full:
+        ok = True
+        for loops in (v, v.T):  # rows, then columns
+            steps = torch.angle(torch.roll(loops, -1, -1) / loops)
+            n = torch.round(steps.sum(-1) / (2 * math.pi)).abs()
+            resolved = steps.abs().amax(-1) < math.pi / 2
+            bad = torch.where(resolved, n > 0, torch.full_like(resolved, strict))
+            ok = ok and not bool(bad.any())
+        out.append(ok)
+    return torch.tensor(out)
+
+
+@pytest.mark.parametrize("shape", [(16, 16), (15, 17), (9, 8), (12, 7)])
+@pytest.mark.parametrize("strict", [False, True])
+def test_winding_test_agrees_with_the_phase_angles_of_the_full_loops(shape, strict):
+    # The quadrant-turn count (no atan2) against the phase angles of the loops built explicitly:
+    # the half layout's rows completed by Hermitian symmetry, and a full-layout region.
+    H, W = shape
+    g = torch.Generator().manual_seed(H * W)
+    t1 = torch.arange(H, dtype=torch.float64)[:, None] * 2 * math.pi / H
+    t2 = torch.arange(W, dtype=torch.float64)[None, :] * 2 * math.pi / W
+    # Real-coefficient trigonometric polynomials (Hermitian: d(-ω) = conj d(ω)), some winding.
+    full = torch.ones(60, H, W, dtype=torch.complex128) * torch.linspace(0.05, 3, 60, dtype=torch.float64)[:, None, None]
+    for k1 in range(-2, 3):
+        for k2 in range(-2, 3):
+            c = torch.randn(60, generator=g, dtype=torch.float64) / (1 + k1 * k1 + k2 * k2)
+            full = full + c[:, None, None] * torch.exp(1j * (k1 * t1 + k2 * t2))
+    ref = _reference_windings(full, strict)
+    assert 5 < int(ref.sum()) < 55  # both answers occur
+    half = StationaryRegion(lambda c: c, 1e-7, grid=(H, W), layout="half")
+    assert torch.equal(half._winding_ok_exact(full[..., : W // 2 + 1].contiguous(), strict), ref)
+    whole = StationaryRegion(lambda c: c, 1e-7, grid=(H, W), layout="full")
+    assert torch.equal(whole._winding_ok_exact(full, strict), ref)
+
+
 def test_screened_chord_test_equals_the_projection():
     g = torch.Generator().manual_seed(1)
     d0 = torch.randn(8, 32, 17, generator=g, dtype=torch.complex128)

@@ -629,3 +629,40 @@ def test_fast_filter_algebra_equals_the_plain_formulas(support):
                           torch.einsum("bikhw,bkjhw->bijhw", M.to(F.dtype), F), rtol=1e-12, atol=1e-12)
     x = torch.rand(B, C, 9, 14, generator=g, dtype=torch.float64)
     assert torch.allclose(periodic_spectrum(x), torch.fft.rfft2(_periodic_component(x)), rtol=1e-10, atol=1e-10)
+
+
+def test_radial_interpolation_matrix_is_np_interp_of_each_node():
+    from torchbtf.models.sar import RADIAL_NODES, _radial_freq, _radial_interp
+
+    f = _radial_freq((20, 13), "cpu")
+    A = _radial_interp(f)
+    for k in range(len(RADIAL_NODES)):
+        e = np.zeros(len(RADIAL_NODES))
+        e[k] = 1
+        ref = np.interp(f.flatten().numpy(), np.array(RADIAL_NODES), e)  # constant beyond the end nodes
+        assert np.allclose(A[k].numpy(), ref, atol=1e-15)
+
+
+def test_adjugate_memo_is_by_value_and_implied_gain_leaves_the_power_alone():
+    from torchbtf.models.sar import (
+        _adjugate_polys,
+        _adjugate_polys_eval,
+        _implied_gain,
+        _inverse_power,
+    )
+
+    sup = Support.nearest(4, planes=3, kind="half")
+    g = torch.Generator().manual_seed(0)
+    coef = 0.05 * torch.randn(2, sup.num_terms, generator=g, dtype=torch.float64)
+    first = _adjugate_polys(coef, sup)
+    assert _adjugate_polys(coef, sup) is first  # the memo
+    coef.mul_(1.5)  # in place: a new value, a new entry
+    adj, det = _adjugate_polys(coef, sup)
+    adj0, det0 = _adjugate_polys_eval(coef, sup)
+    assert torch.equal(det, det0) and all(torch.equal(a, b) for r, r0 in zip(adj, adj0) for a, b in zip(r, r0))
+    assert not torch.equal(det, first[1])
+    P = _inverse_power(coef, sup, (16, 16))
+    kept = P.clone()
+    K = _implied_gain(coef, sup, (16, 16), power=P)
+    assert torch.equal(P, kept)
+    assert torch.allclose(K, _implied_gain(coef, sup, (16, 16)), rtol=1e-13, atol=0)

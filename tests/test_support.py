@@ -71,3 +71,19 @@ def test_bad_supports():
         Support.nearest(3, kind="sideways")
     with pytest.raises(ValueError, match="non-zero variance"):
         Support.from_correlation(torch.ones(1, 1, 16, 16))
+
+
+def test_select_support_takes_the_spectrum_given():
+    from torchbtf.models.spectral import periodic_component
+    from torchbtf.support import select_support
+    from torchbtf.textures import real_texture
+
+    x = real_texture("brick", "native", 64, dtype=torch.float64)
+    z = periodic_component(x - x.mean((-2, -1), keepdim=True))
+    a = select_support(z, planes=1, periodize=False, max_bytes=1300)
+    b = select_support(z, planes=1, periodize=False, max_bytes=1300, spectrum=torch.fft.rfft2(z))
+    assert a == b and a.num_terms > 4
+    with pytest.raises(ValueError, match="rfft2 of the periodic planes"):
+        select_support(z, planes=1, periodize=False, spectrum=torch.fft.rfft2(z)[..., :-1])
+    with pytest.raises(ValueError, match="periodize=False"):
+        select_support(z, planes=1, spectrum=torch.fft.rfft2(z))

@@ -286,17 +286,26 @@ class Support:
 
 
 # ---------------------------------------------------------------------------- data-driven selection
-def _pooled_autocovariance(x: torch.Tensor, periodize: bool = True) -> torch.Tensor:
-    """``Σ_i C_ii(u)`` of the centred (periodic components of the) planes, batch mean, ``(H, W)``."""
+def _pooled_autocovariance(x: torch.Tensor, periodize: bool = True, spectrum: torch.Tensor | None = None
+                           ) -> torch.Tensor:
+    """``Σ_i C_ii(u)`` of the centred (periodic components of the) planes, batch mean, ``(H, W)``.
+
+    ``spectrum``: ``rfft2`` of the (periodic) planes ``x``, already computed (its DC is ignored)."""
     from .models.spectral import periodic_component
 
-    y = x.to(torch.float64)
-    y = y - y.mean(dim=(-2, -1), keepdim=True)
-    if periodize:
-        y = periodic_component(y)
-    f = torch.fft.rfft2(y)
-    p = (f.real ** 2 + f.imag ** 2).sum(1).mean(0)
-    return torch.fft.irfft2(p, s=y.shape[-2:]) / (y.shape[-2] * y.shape[-1])
+    if spectrum is None:
+        y = x.to(torch.float64)
+        y = y - y.mean(dim=(-2, -1), keepdim=True)
+        if periodize:
+            y = periodic_component(y)
+        f = torch.fft.rfft2(y)
+    else:
+        f = spectrum
+    r = torch.view_as_real(f)
+    p = torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1]).sum(1).mean(0)
+    if spectrum is not None:
+        p[0, 0] = 0  # centred
+    return torch.fft.irfft2(p, s=x.shape[-2:]) / (x.shape[-2] * x.shape[-1])
 
 
 def _ar_residual(acov: torch.Tensor, offs: list[Offset]) -> float:
@@ -316,7 +325,8 @@ def _ar_residual(acov: torch.Tensor, offs: list[Offset]) -> float:
 
 def select_support(x: torch.Tensor, kind: str = "half", planes: int | None = None, cross: bool = True,
                    instantaneous: bool | str = "lower", max_offsets: int = 24, radius: int | None = None,
-                   max_bytes: int | None = None, peaks: int = 8, periodize: bool = True) -> Support:
+                   max_bytes: int | None = None, peaks: int = 8, periodize: bool = True,
+                   spectrum: torch.Tensor | None = None) -> Support:
     """A neighbourhood chosen from the data: BIC order selection plus long-lag correlation peaks.
 
     1. The pooled autocovariance ``Σ_i C_ii(u)`` of the planes' periodic components (no border
@@ -332,7 +342,8 @@ def select_support(x: torch.Tensor, kind: str = "half", planes: int | None = Non
 
     At most ``max_offsets`` offsets per plane pair, and, with ``max_bytes``, no more than the
     model's stored size allows (float32 coefficients plus this support's JSON).
-    ``periodize=False``: ``x`` is already periodic (a torus sample, or a periodic component).
+    ``periodize=False``: ``x`` is already periodic (a torus sample, or a periodic component);
+    ``spectrum``: then its ``rfft2``, where the caller has it (complex ``(B, C, H, W // 2 + 1)``).
 
     Shape:
         x: ``(B, C, H, W)`` or ``(C, H, W)``.
@@ -359,7 +370,10 @@ def select_support(x: torch.Tensor, kind: str = "half", planes: int | None = Non
     R = min(min(H, W) // 4, 32) if radius is None else int(radius)
     if R < 1:
         raise ValueError(f"image {H}x{W} is too small to select a support")
-    acov = _pooled_autocovariance(x, periodize)
+    if spectrum is not None and (periodize or spectrum.shape != (B, C, H, W // 2 + 1)):
+        raise ValueError(f"spectrum {tuple(spectrum.shape)} must be the rfft2 of the periodic planes "
+                         f"{(B, C, H, W)} (periodize=False)")
+    acov = _pooled_autocovariance(x, periodize, spectrum)
     if not float(acov[0, 0]) > 0:
         raise ValueError("select_support: the planes are constant (zero variance), nothing to select from")
     N = H * W * B
@@ -395,14 +409,17 @@ def select_support(x: torch.Tensor, kind: str = "half", planes: int | None = Non
     # Long-lag peaks of the autocorrelation: strict local maxima over their 3×3 neighbours,
     # beyond the local neighbourhood and within the radius, in the kind's half (vectorised).
     rho = acov / acov[0, 0]
-    pad = torch.nn.functional.pad(rho[None, None], (1, 1, 1, 1), mode="circular")[0, 0]
-    nb = torch.stack([pad[1 + a:1 + a + H, 1 + b:1 + b + W] for a in (-1, 0, 1) for b in (-1, 0, 1)
-                      if (a, b) != (0, 0)]).amax(0)
     reach = max(max(abs(s[0]), abs(s[1])) for s in best)
     u = torch.arange(-R, R + 1)
     u1, u2 = u[:, None].expand(-1, len(u)), u[None, :].expand(len(u), -1)
-    win = rho[u1 % H, u2 % W]
-    ok = (win > nb[u1 % H, u2 % W]) & (win >= 0.1) & (torch.maximum(u1.abs(), u2.abs()) > reach)
+    # The lags within R + 1 (torus-wrapped), then each lag's largest of its 8 neighbours.
+    v = torch.arange(-R - 1, R + 2)
+    ext = rho[(v % H)[:, None], (v % W)[None, :]]
+    n = 2 * R + 1
+    nb = torch.stack([ext[1 + a:1 + a + n, 1 + b:1 + b + n] for a in (-1, 0, 1) for b in (-1, 0, 1)
+                      if (a, b) != (0, 0)]).amax(0)
+    win = ext[1:-1, 1:-1]
+    ok = (win > nb) & (win >= 0.1) & (torch.maximum(u1.abs(), u2.abs()) > reach)
     if kind == "half":
         ok &= (u1 > 0) | ((u1 == 0) & (u2 > 0))
     elif kind == "causal":

@@ -74,22 +74,37 @@ def check_grid(size: tuple[int, int] | None = None, radius: int = 1, factor: int
     return tuple(int(min(hi, max(lo, factor * int(n)))) for n in size)  # type: ignore[return-value]
 
 
-def _steps(v: torch.Tensor, dim: int, wrap: bool) -> torch.Tensor:
-    """The phase steps ``angle(v[k + 1] conj v[k])`` along ``dim`` (with the wrap step ``k = n − 1 → 0``).
+def _turns(v: torch.Tensor, dim: int, wrap: bool, both: bool = False) -> tuple[torch.Tensor, ...]:
+    """Quadrant turns of the polygons ``v[0] → v[1] → …`` along ``dim`` (``wrap``: closed by ``v[n − 1] → v[0]``).
 
-    From the real and imaginary parts (atan2 of real tensors is ~3x faster than the complex
-    angle; the same products and sums as the complex multiply).
+    Returns ``(turns, resolved)`` reduced over ``dim``: the sum of the steps' quadrant changes
+    (±1 each, anticlockwise positive; quadrants half-open, ``Re ≥ 0, Im ≥ 0`` the first) and
+    whether every step turns by less than π/2 (``Re(v[k + 1] conj v[k]) > 0``). A step of less
+    than π/2 crosses at most one axis, so on a closed, resolved polygon the turns are 4 times its
+    winding number about 0 (the steps' phase angles summed over 2π), from compares and int8
+    arithmetic only (no atan2). ``both``: also the turns of the conjugated, reversed polygon
+    ``conj v[n − 1] → … → conj v[0]`` (the half layout's second half row):
+    ``(turns, mirrored turns, resolved)``.
     """
     n = v.shape[dim]
     a, b = v.real, v.imag
-    a0, b0 = a.narrow(dim, 0, n - 1), b.narrow(dim, 0, n - 1)
-    a1, b1 = a.narrow(dim, 1, n - 1), b.narrow(dim, 1, n - 1)
     if wrap:
-        a0, b0 = torch.cat([a0, a.narrow(dim, n - 1, 1)], dim), torch.cat([b0, b.narrow(dim, n - 1, 1)], dim)
-        a1, b1 = torch.cat([a1, a.narrow(dim, 0, 1)], dim), torch.cat([b1, b.narrow(dim, 0, 1)], dim)
-    re = torch.mul(a1, a0).add_(b1 * b0)
-    im = torch.mul(b1, a0).sub_(a1 * b0)
-    return torch.atan2(im, re)
+        dot = torch.mul(a, torch.roll(a, -1, dim)).addcmul_(b, torch.roll(b, -1, dim))
+    else:
+        dot = torch.mul(a.narrow(dim, 0, n - 1), a.narrow(dim, 1, n - 1))
+        dot.addcmul_(b.narrow(dim, 0, n - 1), b.narrow(dim, 1, n - 1))
+    resolved = (dot > 0).all(dim)
+    re_neg = a < 0
+
+    def turns(im_low):  # quadrant 0..3 anticlockwise, then the wrapped steps (q1 − q0 + 1) mod 4 − 1
+        q = im_low.to(torch.int8) * 2 + (re_neg ^ im_low).to(torch.int8)
+        q1 = torch.roll(q, -1, dim) if wrap else q.narrow(dim, 1, n - 1)
+        q0 = q if wrap else q.narrow(dim, 0, n - 1)
+        return ((q1 - q0 + 1) & 3).sum(dim) - q0.shape[dim]
+
+    if both:  # conj v: Im < 0 where Im v > 0; the reversed polygon's steps are the negated ones
+        return turns(b < 0), -turns(b > 0), resolved
+    return turns(b < 0), resolved
 
 
 class StationaryRegion:
@@ -346,44 +361,45 @@ class StationaryRegion:
 
     def _winding_ok_exact(self, d: torch.Tensor, strict: bool, cols: torch.Tensor | None = None,
                           rows_idx: torch.Tensor | None = None) -> torch.Tensor:
-        """The winding test from the phases, on the given column and row loops only (default all)."""
+        """The winding test from the loops' quadrant turns (:func:`_turns`), on the given column
+        and row loops only (default all)."""
         B = d.shape[0]
         per = max(1, _CHUNK // max(1, d[0].numel()))
         if B > per:  # a few images at a time: the passes stay in cache (2.5x at 20 × 512²)
             return torch.cat([self._winding_ok_exact(d[i:i + per], strict, cols, rows_idx) for i in range(0, B, per)])
 
-        def count(total: torch.Tensor, biggest: torch.Tensor) -> torch.Tensor:
+        def count(turns: torch.Tensor, resolved: torch.Tensor) -> torch.Tensor:
             # A loop whose phase jumps by π/2 or more between neighbours is not resolved by the
             # grid (it passes a near-zero: the chord test's business): its count is not used.
-            n = (total / (2 * math.pi)).round().abs()
-            resolved = biggest < math.pi / 2
+            n = turns.abs() // 4
             return torch.where(resolved, n, torch.ones_like(n) if strict else torch.zeros_like(n)).amax(-1)
 
         cl = d if cols is None else d[:, :, cols]
-        st = _steps(cl, -2, wrap=True)  # (B, H, w'): the column loops' phase steps
-        ok_cols = count(st.sum(-2), st.abs().amax(-2)) == 0 if cl.shape[-1] else torch.ones(B, dtype=torch.bool,
-                                                                                           device=d.device)
+        ok_cols = count(*_turns(cl, -2, wrap=True)) == 0 if cl.shape[-1] else torch.ones(B, dtype=torch.bool,
+                                                                                        device=d.device)
         if self.layout != "half":
             rl = d if rows_idx is None else d[:, rows_idx]
-            st = _steps(rl, -1, wrap=True)
-            return ok_cols & ((count(st.sum(-1), st.abs().amax(-1)) == 0) if rl.shape[1] else True)
-        # A full row r of the half layout is half row r, then the conjugate of half row −r reversed:
-        # its phase steps are those of the two half rows (a conjugated, reversed sequence has the
-        # same steps), joined where the halves meet: at column W/2 (even W) that junction is the
-        # last step of half row −r (column W/2 is Hermitian), at the wrap the first (column 0 is).
-        # For odd W the halves meet between d[r, Wr−1] and conj d[−r, Wr−1]: one more step.
-        H, W, Wr = d.shape[-2], self.grid[1], d.shape[-1]
+            return ok_cols & ((count(*_turns(rl, -1, wrap=True)) == 0) if rl.shape[1] else True)
+        # A full row r of the half layout is half row r, then the conjugate of half row −r reversed
+        # (its turns: _turns' mirrored ones of half row −r), joined by two steps: d[r, Wr−1] →
+        # conj d[−r, Wr−1] and, at the wrap, conj d[−r, 0] → d[r, 0]. For even W both join a
+        # Hermitian column's value to itself (up to rounding: a value just above or just below an
+        # axis must be counted on one side throughout, so the joins are counted too); for odd W
+        # the first is a real step between the halves.
+        H, Wr = d.shape[-2], d.shape[-1]
         rows = torch.arange(H, device=d.device) if rows_idx is None else rows_idx
         neg = (-rows) % H
-        st = _steps(d, -1, wrap=False)  # (B, H, Wr − 1), every half row
-        total = st.sum(-1)
-        big = st.abs().amax(-1) if Wr > 1 else torch.zeros_like(total)
-        tot, mx = total[:, rows] + total[:, neg], torch.maximum(big[:, rows], big[:, neg])
-        if W % 2:
-            last = d[:, :, -1]
-            j = _steps(torch.stack([last[:, rows], last[:, neg].conj()], -1), -1, wrap=False)[..., 0]
-            tot, mx = tot + j, torch.maximum(mx, j.abs())
-        return ok_cols & ((count(tot, mx) == 0) if rows.numel() else True)
+        if Wr > 1:
+            fwd, back, res = _turns(d, -1, wrap=False, both=True)  # (B, H): every half row
+            tot, ok = fwd[:, rows] + back[:, neg], res[:, rows] & res[:, neg]
+        else:
+            tot = torch.zeros(B, rows.numel(), dtype=torch.long, device=d.device)
+            ok = torch.ones(B, rows.numel(), dtype=torch.bool, device=d.device)
+        last, first = d[:, :, -1], d[:, :, 0]
+        for a, b in ((last[:, rows], last[:, neg].conj()), (first[:, neg].conj(), first[:, rows])):
+            j, rj = _turns(torch.stack([a, b], -1), -1, wrap=False)
+            tot, ok = tot + j, ok & rj
+        return ok_cols & ((count(tot, ok) == 0) if rows.numel() else True)
 
     def segment(self, start: torch.Tensor, end: torch.Tensor, samples: int = 2,
                 det_start: torch.Tensor | None = None, det_end: torch.Tensor | None = None) -> torch.Tensor:

@@ -22,6 +22,7 @@ Estimation:
 """
 from __future__ import annotations
 
+import collections
 import dataclasses
 import functools
 import math
@@ -438,13 +439,10 @@ def _radial_interp(f: torch.Tensor) -> torch.Tensor:
     """The linear interpolation from :data:`RADIAL_NODES` to the frequencies ``f`` as a matrix ``(K, f.numel())``."""
     K = len(RADIAL_NODES)
     pos = ((f.to(torch.float64).flatten() * (2 * RADIAL_RINGS)) - 0.5).clamp(0, K - 1)
-    lo = pos.floor().long().clamp(max=K - 1)
-    hi = (lo + 1).clamp(max=K - 1)
-    t = pos - lo
-    A = torch.zeros(K, pos.numel(), dtype=torch.float64, device=f.device)
-    col = torch.arange(pos.numel(), device=f.device)
-    A.index_put_((lo, col), 1 - t, accumulate=True)
-    return A.index_put_((hi, col), t, accumulate=True)
+    # The hat functions max(0, 1 − |pos − k|): 1 − t at the node below, t at the one above (in
+    # place: twice as fast as scattering the two weights).
+    A = pos[None] - torch.arange(K, dtype=torch.float64, device=f.device)[:, None]
+    return A.abs_().neg_().add_(1).clamp_min_(0)
 
 
 def _radial_power(gain_db: torch.Tensor, f: torch.Tensor, p: float = 0.5) -> torch.Tensor:
@@ -460,12 +458,21 @@ def _abs2(x: torch.Tensor) -> torch.Tensor:
     return torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1])
 
 
-def _colour_matrix(radial: torch.Tensor, f: torch.Tensor) -> torch.Tensor:
+def _colour_matrix(radial: torch.Tensor, f: torch.Tensor, interp: torch.Tensor | None = None) -> torch.Tensor:
     """The matrix factor ``M (B, C, C, *f.shape)`` float64 of ``radial (B, K, C, C)`` at frequencies
-    ``f``: the node matrices interpolated linearly in ``|f|`` (one matmul, :func:`_radial_interp`)."""
+    ``f``: the node matrices interpolated linearly in ``|f|`` (one matmul, :func:`_radial_interp`;
+    ``interp``: that matrix, already built)."""
     B, K, C, _ = radial.shape
     R = radial.to(torch.float64).permute(0, 2, 3, 1).reshape(B * C * C, K)
-    return (R @ _radial_interp(f)).reshape(B, C, C, *f.shape)
+    return (R @ (_radial_interp(f) if interp is None else interp)).reshape(B, C, C, *f.shape)
+
+
+@functools.lru_cache(maxsize=8)
+def _grid_interp(H: int, W: int, r0: int, r1: int, device) -> tuple[torch.Tensor, torch.Tensor]:
+    """``|f|`` on rows ``r0:r1`` of the rfft half grid of ``(H, W)`` and its :func:`_radial_interp`
+    matrix (cached: the calibration lattices, at most 256², recur in every fit of a batch of crops)."""
+    f = _radial_freq((H, W), device, slice(r0, r1))
+    return f, _radial_interp(f)
 
 
 def _radial_matrix(radial: torch.Tensor, basis: torch.Tensor | None, f: torch.Tensor):
@@ -811,13 +818,35 @@ def _pad_to(P: torch.Tensor, n: int) -> torch.Tensor:
     return torch.nn.functional.pad(P, (k, k, k, k)) if k else P
 
 
+_ADJ_MEMO: collections.OrderedDict = collections.OrderedDict()
+_ADJ_MEMO_SIZE = 4  # the last few coefficient sets: a fit evaluates the same ones on 2-3 grids
+
+
 def _adjugate_polys(coef: torch.Tensor, support: Support) -> tuple[list[list[torch.Tensor]], torch.Tensor]:
     """Coefficient windows of the adjugate entries and of ``det Λ`` (C ≤ 3), float64.
 
     ``Λ_ij(ω) = Σ_s L_ij[s] exp(+i ω·s)`` with ``L = δ_ij δ_s0 − a_{s,i,j}``; cofactors and the
     determinant are sums of products of these polynomials, i.e. of convolutions of the
-    windows. All are padded to the determinant's window.
+    windows. All are padded to the determinant's window. The results for the last few
+    (CPU) coefficient sets are kept (by value; callers never modify them).
     """
+    key = None
+    if coef.device.type == "cpu" and not coef.requires_grad and coef.numel() <= 1 << 14:
+        key = (support, coef.dtype, tuple(coef.shape), coef.detach().contiguous().numpy().tobytes())
+        hit = _ADJ_MEMO.get(key)
+        if hit is not None:
+            _ADJ_MEMO.move_to_end(key)
+            return hit
+    out = _adjugate_polys_eval(coef, support)
+    if key is not None:
+        _ADJ_MEMO[key] = out
+        while len(_ADJ_MEMO) > _ADJ_MEMO_SIZE:
+            _ADJ_MEMO.popitem(last=False)
+    return out
+
+
+def _adjugate_polys_eval(coef: torch.Tensor, support: Support) -> tuple[list[list[torch.Tensor]], torch.Tensor]:
+    """:func:`_adjugate_polys` without the memo."""
     K, R = _coef_kernel(coef.to(torch.float64), support)
     C = support.planes
     L = -K
@@ -1889,11 +1918,11 @@ class SAREstimator(nn.Module):
             raise ValueError(f"band_moisan must be a bool or a non-negative int (rounds), got {band_moisan!r}")
         self.band_moisan = band_moisan
 
-    def _support_for(self, C: int, x: torch.Tensor | None = None) -> Support:
+    def _support_for(self, C: int, x: torch.Tensor | None = None, spectrum: torch.Tensor | None = None) -> Support:
         if self.support is None and x is not None and self.support_bytes:
             sup = select_support(x, kind="half", planes=C, cross=self.spectral == "3d",
                                  max_offsets=DEFAULT_MAX_OFFSETS, max_bytes=self.support_bytes,
-                                 periodize=False)  # x: the periodic planes forward() fits
+                                 periodize=False, spectrum=spectrum)  # x: the periodic planes forward() fits
         else:
             sup = self.support or Support.nearest(DEFAULT_SUPPORT_SIZE, planes=C, kind="half")
         if sup.planes != C:
@@ -1916,7 +1945,8 @@ class SAREstimator(nn.Module):
         z_raw = z
         if self.periodize:  # the torus model must not see the crop's border jumps as texture
             z = periodic_component(z)
-        support = self._support_for(x.shape[1], z if min(x.shape[-2:]) >= 16 and target.amin() > 0 else None)
+        zf = torch.fft.rfft2(z)  # the periodic planes' spectrum: the support's, the spread's and the band's
+        support = self._support_for(x.shape[1], z if min(x.shape[-2:]) >= 16 and target.amin() > 0 else None, zf)
         x = check_images(x, min_size=2 * support.radius + 2)
         # Decorrelated (pca2d) planes have level 0: compare them with the colour level instead.
         level = mu if basis is None else mu.norm(dim=1, keepdim=True).expand_as(mu)
@@ -1963,7 +1993,7 @@ class SAREstimator(nn.Module):
             if guard:
                 bad = bad | (ratio > self.max_variance_ratio).any(1)
             # The density's concentration against the data's (SPREAD_FRACTION; bisected to 2^-12).
-            sgrid, min_spread = spread_floor(z) if SPREAD_FRACTION > 0 else (None, None)
+            sgrid, min_spread = spread_floor(z, zf) if SPREAD_FRACTION > 0 else (None, None)
 
             def spread_ok(cb, s2, lo, power=None):
                 return (_spread(_inverse_power(cb, support, sgrid) if power is None else power, s2, sgrid) >= lo).all(1)
@@ -2103,7 +2133,7 @@ class SAREstimator(nn.Module):
             if COLOUR_MOISAN and bgrid == tuple(z.shape[-2:]):  # (spectral.moisan_crop_density)
                 fine = (_rotated_inverse(coef[i], support, (2 * bgrid[0], 2 * bgrid[1]))[0] * sq).permute(0, 3, 4, 1, 2)
             R = fit_colour_band(z_raw[i], (inv * sq).permute(0, 3, 4, 1, 2), periodic=z[i], smooth_share=share[i],
-                                fine=fine)
+                                fine=fine, spectrum=zf[i])
             return R, _inverse_power(coef[i], support, grid, radial=R, rotated=inv if grid == bgrid else None)
 
         if colour:
@@ -2129,8 +2159,7 @@ class SAREstimator(nn.Module):
             v = torch.einsum("bij,bj->bi", K, sigma2.to(torch.float64))
             d = torch.where(target > 0, (target / v.clamp_min(1e-300)).sqrt(), torch.ones_like(v))
             radial = radial * d[:, None, :, None]
-            power = power * (d * d)[:, :, None, None, None]
-            K = _implied_gain(coef, support, grid, radial=radial, power=power)
+            K = K * (d * d)[:, :, None]  # row i of M scaled by d_i: |(M Λ^{-1})_ij|² by d_i²
             err = torch.einsum("bij,bj->bi", K, sigma2.to(torch.float64)) / target.clamp_min(1e-300) - 1
             info["calibration_error"] = [float(e) for e in err.abs().amax(1)]
             ratio = 1 + err
@@ -2207,22 +2236,25 @@ def _effective_frequencies(P: torch.Tensor, W: int) -> torch.Tensor:
     return P.sum((-2, -1)) ** 2 / (P * P).sum((-2, -1)).clamp_min(1e-300)
 
 
-def _data_spread(z: torch.Tensor) -> torch.Tensor:
+def _data_spread(z: torch.Tensor, spectrum: torch.Tensor | None = None) -> torch.Tensor:
     """Effective number of half-plane frequencies of each plane's periodogram, ``(B, C)``
-    (:func:`_effective_frequencies`); ``z (B, C, H, W)``: zero-mean (periodic) planes."""
-    return _effective_frequencies(_abs2(torch.fft.rfft2(z.to(torch.float64))), z.shape[-1])
+    (:func:`_effective_frequencies`); ``z (B, C, H, W)``: zero-mean (periodic) planes;
+    ``spectrum``: their ``rfft2``, where already computed."""
+    return _effective_frequencies(_abs2(torch.fft.rfft2(z.to(torch.float64)) if spectrum is None else spectrum),
+                                  z.shape[-1])
 
 
-def spread_floor(z: torch.Tensor) -> tuple[tuple[int, int], torch.Tensor]:
+def spread_floor(z: torch.Tensor, spectrum: torch.Tensor | None = None) -> tuple[tuple[int, int], torch.Tensor]:
     """The stabilize spread guard's grid and floor for the planes ``z`` (zero-mean, periodic).
 
     A density's spread on the returned grid (``SPREAD_GRID``, capped by ``z``'s size) must be at
     least the floor ``(B, C)``: ``SPREAD_FRACTION`` of the planes' periodogram spread, scaled by the
-    two lattices' areas. Shared by the SAR and the CAR estimators.
+    two lattices' areas. Shared by the SAR and the CAR estimators. ``spectrum``: ``rfft2(z)``,
+    where already computed.
     """
     H, W = z.shape[-2:]
     sgrid = (min(H, SPREAD_GRID), min(W, SPREAD_GRID))
-    return sgrid, SPREAD_FRACTION * _data_spread(z) * (sgrid[0] * sgrid[1]) / (H * W)
+    return sgrid, SPREAD_FRACTION * _data_spread(z, spectrum) * (sgrid[0] * sgrid[1]) / (H * W)
 
 
 def _spread(power: torch.Tensor, sigma2: torch.Tensor, size) -> torch.Tensor:
@@ -2282,9 +2314,8 @@ def _implied_gain(coef: torch.Tensor, support: Support, size, poly: bool = True,
     H, W = size
     g = _inverse_power(coef, support, size, poly, radial, radial_basis) if power is None else power
     w = _half_weights(W, coef.device)
-    g = g.clone() if power is not None else g
-    g[..., 0, 0] = 0
-    return (g * w).sum((-2, -1)) / (H * W)
+    # (the DC term subtracted, not zeroed: ``power`` is the caller's)
+    return ((g @ w).sum(-1) - g[..., 0, 0] * w[0]) / (H * W)
 
 
 def _inverse_power(coef: torch.Tensor, support: Support, size, poly: bool = True,
@@ -2300,6 +2331,10 @@ def _inverse_power(coef: torch.Tensor, support: Support, size, poly: bool = True
     if radial is not None and radial.dim() == 4:  # the colour matrix form: |(M Λ^{-1})_ij|², blocks of rows
 
         def finish_matrix(inv, det=None, rows=slice(None)):
+            if H * W <= CALIBRATION_MAX ** 2:
+                r0, r1, _ = rows.indices(H)
+                f, A = _grid_interp(H, W, r0, r1, coef.device)
+                return _radial_abs2(inv, _colour_matrix(radial, f, A))
             return _radial_abs2(inv, _colour_matrix(radial, _radial_freq((H, W), coef.device, rows)))
 
         if rotated is not None:

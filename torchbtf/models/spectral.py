@@ -247,6 +247,28 @@ def _sym_sqrt(A: torch.Tensor, inverse: bool = False, both: bool = False):
     return (V * (e.rsqrt() if inverse else e.sqrt())[..., None, :]) @ Vt * tr.rsqrt().pow(1 if inverse else -1)
 
 
+def _congruence_root(S: torch.Tensor, T: torch.Tensor) -> torch.Tensor:
+    """The symmetric PSD ``X`` with ``X S X = T`` for SPD ``S`` and PSD ``T`` ``(..., C, C)``.
+
+    ``X = S^{-1/2} (S^{1/2} T S^{1/2})^{1/2} S^{-1/2}``, computed as ``L^{-T} (Lᵀ T L)^{1/2} L^{-1}``
+    with ``S = L Lᵀ`` (Cholesky): the same matrix, one eigendecomposition instead of two.
+    Where the Cholesky factorisation fails (``S`` numerically singular) the two square roots'
+    form is used, with their eigenvalue floor.
+    """
+    L, info = torch.linalg.cholesky_ex(S)
+    bad = info != 0
+    if bool(bad.any()):
+        L = torch.where(bad[..., None, None], torch.eye(S.shape[-1], dtype=S.dtype, device=S.device), L)
+    Y = _sym_sqrt(L.transpose(-1, -2) @ T @ L)
+    Li = torch.linalg.solve_triangular(L, torch.eye(S.shape[-1], dtype=S.dtype, device=S.device).expand_as(L),
+                                       upper=False)
+    X = Li.transpose(-1, -2) @ Y @ Li
+    if bool(bad.any()):
+        Sh, Si = _sym_sqrt(S[bad], both=True)
+        X[bad] = Si @ _sym_sqrt(Sh @ T.expand_as(S)[bad] @ Sh) @ Si
+    return X
+
+
 @functools.lru_cache(maxsize=16)
 def _ring_layout(H: int, W: int, device: str):
     """The band fit's rings on the rfft half grid of ``(H, W)`` (cached): each frequency's ring
@@ -266,7 +288,7 @@ def _ring_layout(H: int, W: int, device: str):
 
 def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodic: torch.Tensor | None = None,
                     smooth_share: float | torch.Tensor | None = None, fine: torch.Tensor | None = None,
-                    rounds: int = MOISAN_ROUNDS) -> torch.Tensor:
+                    rounds: int = MOISAN_ROUNDS, spectrum: torch.Tensor | None = None) -> torch.Tensor:
     """The colour band-limit factor ``radial (B, K, C, C)`` of a model with synthesis filter ``Fm``.
 
     ``raw (B, C, H, W)``: the zero-mean training planes; ``Fm``: the model's synthesis filter
@@ -283,7 +305,8 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     ``X = S^{-1/2}(S^{1/2} T S^{1/2})^{1/2} S^{-1/2}``), exact for a density constant over a ring.
     The estimators then fold one amplitude per plane into the rows (the exact variance).
     ``periodic``: the planes' periodic components when already computed (or the planes
-    themselves, for a toroidal sample: no smooth part). Shared by the SAR, CAR and GMRF.
+    themselves, for a toroidal sample: no smooth part); ``spectrum``: their ``rfft2``, where the
+    caller has it. Shared by the SAR, CAR and GMRF.
 
     ``fine``: the model's filter ``F`` on the rfft half grid of the doubled crop ``(2H, 2W)``
     (complex ``(B, 2H, W + 1, C, C)``; only for crops within the band grid). The target is the
@@ -304,7 +327,12 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     B, C, H, W = raw.shape
     K = len(RADIAL_NODES)
     raw = raw.to(torch.float64)
-    if periodic is None:  # the periodic component's spectrum directly (no inverse FFT)
+    if spectrum is not None:
+        if periodic is None or spectrum.shape != (B, C, H, W // 2 + 1):
+            raise ValueError(f"spectrum {tuple(spectrum.shape)} must be the rfft2 of the periodic planes "
+                             f"{(B, C, H, W)}")
+        Z = spectrum.to(torch.complex128).clone()
+    elif periodic is None:  # the periodic component's spectrum directly (no inverse FFT)
         Z = periodic_spectrum(raw)
     else:
         Z = torch.fft.rfft2(periodic.to(torch.float64))
@@ -341,9 +369,7 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
         for _ in range(iters):
             Mu = (Rt.permute(0, 2, 3, 1).reshape(B * C * C, K) @ interp).reshape(B, C, C, -1).permute(0, 3, 1, 2)
             S = torch.einsum("kr,brij->bkij", A, Mu @ S0 @ Mu.transpose(-1, -2))
-            Sh, Si = _sym_sqrt(S, both=True)
-            X = Si @ _sym_sqrt(Sh @ T @ Sh) @ Si
-            Rt = torch.where(valid[None, :, None, None], X @ Rt, Rt)
+            Rt = torch.where(valid[None, :, None, None], _congruence_root(S, T) @ Rt, Rt)
         return Rt
 
     Rt = fixed_point(Rt, T)
