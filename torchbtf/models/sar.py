@@ -23,6 +23,7 @@ Estimation:
 from __future__ import annotations
 
 import collections
+import contextlib
 import dataclasses
 import functools
 import math
@@ -835,13 +836,15 @@ def _adjugate_polys(coef: torch.Tensor, support: Support) -> tuple[list[list[tor
         key = (support, coef.dtype, tuple(coef.shape), coef.detach().contiguous().numpy().tobytes())
         hit = _ADJ_MEMO.get(key)
         if hit is not None:
-            _ADJ_MEMO.move_to_end(key)
+            with contextlib.suppress(KeyError):  # (another thread may have dropped it meanwhile)
+                _ADJ_MEMO.move_to_end(key)
             return hit
     out = _adjugate_polys_eval(coef, support)
     if key is not None:
         _ADJ_MEMO[key] = out
         while len(_ADJ_MEMO) > _ADJ_MEMO_SIZE:
-            _ADJ_MEMO.popitem(last=False)
+            with contextlib.suppress(KeyError):
+                _ADJ_MEMO.popitem(last=False)
     return out
 
 
