@@ -397,8 +397,7 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
             Kk, Sk, Tu = torch.where(m, Kk, eye), torch.where(m, Sk, eye), torch.where(m, T0, eye)
             Ta = Sk + Tu - Kk  # (identity where not used, as the two below)
             Ta = 0.5 * (Ta + Ta.transpose(-1, -2))
-            Kh, Ki = _sym_sqrt(Kk, both=True)
-            X = Ki @ _sym_sqrt(Kh @ Tu @ Kh) @ Ki
+            X = _congruence_root(Kk, Tu)  # X Kk X = Tu
             Tm = X @ Sk @ X
             pd = torch.linalg.eigvalsh(Ta)[..., 0] > 1e-3 * torch.linalg.eigvalsh(Tm)[..., -1]
             T = torch.where((pd & use)[..., None, None], Ta, torch.where(m, Tm, T0))
