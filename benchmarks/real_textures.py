@@ -327,7 +327,9 @@ def _before() -> list[str]:
 
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
-NOTES = (("Seventh round: the 256² fit's time", DOCS / "real_textures_speed.md"),
+NOTES = (("Eighth round: held-out crops; the smooth share, ring-matched draws, the tile's Moisan view",
+          DOCS / "real_textures_heldout.md"),
+         ("Seventh round: the 256² fit's time", DOCS / "real_textures_speed.md"),
          ("Sixth round: random-phase draws, the CAR's variance target, calibration on the crop's lattice",
           DOCS / "real_textures_phase.md"),
          ("Fifth round: concentrated densities, and the coherent multiscale default", DOCS / "real_textures_spread.md"),

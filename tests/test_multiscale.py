@@ -318,7 +318,7 @@ def test_default_coherent_model_is_as_good_as_the_single_sar_on_real_colour_crop
 def test_crossover_choice_avoids_variance_in_a_handful_of_frequencies():
     # brick upsample2: every candidate's density puts some plane's variance in fewer than
     # BAND_MIN_SPREAD (15) effective frequencies; the choice is then the most spread one (a draw's
-    # std scatters by about 1 / (2 sqrt(n))), not the best ring fit (c = 1/8, spread 5.4).
+    # std scatters by about 1 / (2 sqrt(n))), not the best ring fit.
     from torchbtf.models.spectral import half_weights
     from torchbtf.multiscale import CROSSOVERS, fit_blend_scaled
     from torchbtf.textures import real_texture
@@ -336,7 +336,8 @@ def test_crossover_choice_avoids_variance_in_a_handful_of_frequencies():
     assert max(spreads.values()) < 15
     assert spreads[float(p.crossover[0])] == max(spreads.values())
     c0, a0 = fit_blend_scaled(p.levels, x, min_spread=0.0)
-    assert spreads[float(c0[0])] < spreads[float(p.crossover[0])] - 1, spreads
+    # Unguarded, the best ring fit: another, less spread candidate.
+    assert float(c0[0]) != float(p.crossover[0]) and spreads[float(c0[0])] < spreads[float(p.crossover[0])], spreads
     assert a0.shape == p.scale.shape
 
 

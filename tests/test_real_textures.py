@@ -225,9 +225,52 @@ def test_colour_random_phase_draws_have_each_planes_variance_in_every_draw(monke
         r = torch.stack([model.sample(p, (96, 96), generator=torch.Generator().manual_seed(s)).double().std((-2, -1))
                          .flatten() for s in range(4)]) / sx
         torch.testing.assert_close(r, torch.ones_like(r), atol=1e-4, rtol=0)
-    monkeypatch.setattr(sar, "plane_power", lambda F, W: None)  # without the match: a few % off per draw
+    monkeypatch.setattr(sar, "plane_power", lambda F, W, rings=False: None)  # without the match: a few % off per draw
     model = factor_model("sar", stabilize=True)
     p = model.fit(x)
     r = torch.stack([model.sample(p, (96, 96), generator=torch.Generator().manual_seed(s)).double().std((-2, -1))
                      .flatten() for s in range(4)]) / sx
     assert float((r - 1).abs().max()) > 0.05
+
+
+def _shaded_cheek():
+    # A crop that is not one of benchmarks/real_textures.py's: chelsea's cheek, 72x90, JPEG 60.
+    # Shaded: its std is 1.3-1.4x its Moisan periodic component's (the smooth part).
+    import io
+
+    import numpy as np
+    import skimage.data
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(skimage.data.chelsea()[192:280, 32:138]).save(buf, format="JPEG", quality=60)
+    img = np.asarray(Image.open(io.BytesIO(buf.getvalue())))[8:80, 8:98]
+    return torch.from_numpy(np.ascontiguousarray(img.transpose(2, 0, 1)))[None].float() / 255
+
+
+def test_a_shaded_crops_smooth_part_goes_to_the_lowest_ring_and_each_draw_keeps_its_rings(monkeypatch):
+    # The crop's variance is matched; its smooth part is put where it costs the least ring-dB
+    # (spectral.optimal_smooth_share: here nearly all in the lowest ring) and every random-phase
+    # draw keeps each plane's ring powers (match_plane_power per ring). Measured: 0.90 dB to the
+    # exemplar; the earlier default (half of it there, one scalar per plane and draw) 1.13 dB;
+    # nearly all there with one scalar per plane 1.92 dB (a draw's scatter in the lowest ring
+    # moved its other rings); none of it there (all spread by the calibration) 3.24 dB.
+    from torchbtf.metrics import power_spectrum_distance
+    from torchbtf.models import sar
+
+    x = _shaded_cheek()
+
+    def spec(est):
+        p, syn = est(x), SARSynthesizer()
+        ys = [syn(p, x.shape[-2:], generator=torch.Generator().manual_seed(s)) for s in range(4)]
+        r = torch.stack([y.double().std((-2, -1)) for y in ys]).mean(0) / x.double().std((-2, -1))
+        assert float((r - 1).abs().max()) < 0.02, r
+        return float(torch.stack([power_spectrum_distance(y.clamp(0, 1), x) for y in ys]).mean()), p
+
+    d, p = spec(SAREstimator(stabilize=True))
+    assert min(p.info["band_smooth_share"]) > 0.8
+    assert d < 1.2, d
+    assert spec(SAREstimator(stabilize=True, band_smooth_share=0.0))[0] > d + 1.0
+    per_plane = sar.plane_power
+    monkeypatch.setattr(sar, "plane_power", lambda F, W, rings=False: per_plane(F, W))  # one scalar per plane
+    assert spec(SAREstimator(stabilize=True))[0] > d + 0.3

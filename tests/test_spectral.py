@@ -4,9 +4,14 @@ import torch
 
 from torchbtf.models.spectral import (
     _congruence_root,
+    _moisan_covariance,
     _sym_sqrt,
     fit_colour_band,
+    match_plane_power,
+    moisan_crop_density,
+    optimal_smooth_share,
     periodic_component,
+    plane_power,
 )
 from torchbtf.textures import real_texture
 
@@ -65,3 +70,84 @@ def test_colour_band_fit_takes_the_periodic_spectrum_given():
         fit_colour_band(raw, Fm, periodic=per, spectrum=torch.fft.rfft2(per)[..., :-1])
     with pytest.raises(ValueError, match="rfft2 of the periodic planes"):
         fit_colour_band(raw, Fm, spectrum=torch.fft.rfft2(per))
+
+
+def _share_cost(P, w, E, n, t):
+    # The ring-dB cost written out: the lowest ring gets t E, the calibration scales all by u.
+    v = P * w / n
+    V = v.sum()
+    u = (V + E) / (V + t * E)
+    d0 = 10 * torch.log10(u * (v[0] + t * E) / v[0])
+    return float(d0 ** 2 + 15 * (10 * torch.log10(u)) ** 2)
+
+
+def test_optimal_smooth_share_minimises_the_ring_cost():
+    g = torch.Generator().manual_seed(3)
+    w = torch.arange(1, 18, dtype=F64) * 6
+    n = 96 * 96
+    for _ in range(20):
+        P = torch.rand(1, 17, generator=g, dtype=F64) ** 4 * 10 ** (4 * torch.rand(1, generator=g, dtype=F64))
+        P[0, 0] *= 30 * float(torch.rand(1, generator=g))
+        E = float((P * w / n).sum()) * float(torch.rand(1, generator=g)) * 3
+        t = float(optimal_smooth_share(P, w, torch.tensor([E], dtype=F64), n))
+        best = min(_share_cost(P[0], w, E, n, k / 200) for k in range(201))
+        assert _share_cost(P[0], w, E, n, t) <= best + 0.02 * max(best, 1e-3)
+    # no smooth part: nothing to place (every share costs 0; the first)
+    assert float(optimal_smooth_share(torch.ones(2, 17, dtype=F64), w, torch.zeros(2, dtype=F64), n).max()) == 0.0
+
+
+def _rings_full(field):
+    # The ring powers of a real field from its full 2-D DFT, binned as the band fit's rings are.
+    H, W = field.shape[-2:]
+    P = torch.fft.fft2(field.to(F64)).abs() ** 2
+    f = torch.sqrt(torch.fft.fftfreq(H, dtype=F64)[:, None] ** 2 + torch.fft.fftfreq(W, dtype=F64)[None] ** 2)
+    ring = (torch.ceil(f * 32).long() - 1).clamp(max=16).flatten()
+    keep = f.flatten() > 0
+    flat = P.flatten(-2)[..., keep]
+    return flat.new_zeros(*flat.shape[:-1], 17).index_add_(-1, ring[keep], flat)
+
+
+@pytest.mark.parametrize("size", [(24, 30), (25, 19)])
+def test_match_plane_power_per_ring_gives_each_ring_its_power(size):
+    H, W = size
+    g = torch.Generator().manual_seed(1)
+    # (a real field's filter: Hermitian in the self-conjugate columns, as every model's is)
+    filt = torch.fft.rfft2(torch.randn(2, 3, 3, H, W, generator=g, dtype=F64))
+    want = plane_power(filt, W, rings=True)
+    assert want.shape == (2, 3, 17)
+    # per ring, plane_power sums |F|² over the full grid: its ring sums add up to the total
+    torch.testing.assert_close(want.sum(-1), plane_power(filt, W))
+    noise = torch.fft.rfft2(torch.randn(2, 3, H, W, generator=g, dtype=F64))
+    noise = noise / noise.abs()
+    y = torch.einsum("bijhw,bjhw->bihw", filt, noise)
+    y[..., 0, 0] = 0
+    N2 = (H * W) ** 2  # (the full DFT of the field: N times the half spectrum)
+    full = want > 0  # (a ring with no frequency on a small grid: nothing in it, nothing to scale)
+    assert int((~full).all(0).all(0).sum()) <= 1  # ring 0 (|f| <= 1/32) is empty below 32 pixels
+    before = _rings_full(torch.fft.irfft2(y, s=(H, W), norm="forward"))
+    assert float((before[full] / (want[full] * N2) - 1).abs().max()) > 0.05  # the cross terms of one draw
+    match_plane_power(y, want, W)
+    got = _rings_full(torch.fft.irfft2(y, s=(H, W), norm="forward"))
+    torch.testing.assert_close(got, want * N2, rtol=1e-9, atol=1e-12)
+
+
+def test_moisan_covariance_of_the_torus_view_is_the_tiles():
+    # The expected Moisan spectrum of a torus tile (the "torus" view) against Monte Carlo tiles
+    # drawn from the same density, and against the crop view's, which differs.
+    H = W = 12
+    f = torch.sqrt(torch.fft.fftfreq(2 * H, dtype=F64)[:, None] ** 2 + torch.fft.rfftfreq(2 * W, dtype=F64)[None] ** 2)
+    Sf = 1.0 / (0.002 + f ** 2)  # a steep, low-pass density on the doubled grid
+    K = moisan_crop_density(_moisan_covariance(Sf, (H, W), "torus")[None, None], H, W)[0, 0].real
+    Kc = moisan_crop_density(_moisan_covariance(Sf, (H, W), "crop")[None, None], H, W)[0, 0].real
+    g = torch.Generator().manual_seed(0)
+    n = 4000
+    e = torch.fft.fft2(torch.randn(n, H, W, generator=g, dtype=F64))
+    dens = torch.fft.irfft2(Sf[::2, ::2], s=(H, W))
+    dens = torch.fft.fft2(dens).real.clamp_min(0)  # the tile's density at its own frequencies
+    tiles = torch.fft.ifft2(e * dens.sqrt()).real
+    P = (torch.fft.fft2(periodic_component(tiles[:, None]))[:, 0].abs() ** 2).mean(0) / (H * W)
+    rel = (P[1:, 1:] / K[1:, 1:] - 1).abs()
+    assert float(rel.mean()) < 0.05, float(rel.mean())
+    assert float((Kc[1:, 1:] / K[1:, 1:] - 1).abs().mean()) > 0.02
+    with pytest.raises(ValueError, match="view must be one of"):
+        _moisan_covariance(Sf, (H, W), "wrap")

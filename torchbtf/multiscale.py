@@ -741,7 +741,7 @@ class MultiscaleModel:
         def build():
             F = coherent_filter(levels, size, params.crossover, dtype, syn.tol, params.gains, 2 ** skip_levels,
                                 params.scale)
-            return F, plane_power(F, size[1]) if F.dim() == 5 else None
+            return F, plane_power(F, size[1], rings=True) if F.dim() == 5 else None
 
         F, power = self._cache.fetch(key, build, self.cache_size)
         # (gated here, as SARSynthesizer's: the cache is keyed by the params only; sar_synthesize

@@ -578,7 +578,7 @@ def gmrf_synthesize(params: GMRFParams, size, generator: torch.Generator | None 
             U = params.basis.to(torch.float64)
             F = torch.einsum("bcd,bdkhw->bckhw", U, F) if F.shape[1] > 1 else U[..., None, None] * F
             Z = torch.einsum("bcd,bdhw->bchw", U.to(Z.real.dtype).to(Z.dtype), Z)
-        match_plane_power(Z, plane_power(F, W) * (H * W), W)  # (|Z|² of unit noise: N per frequency)
+        match_plane_power(Z, plane_power(F, W, rings=True) * (H * W), W)  # (|Z|² of unit noise: N per frequency)
         return torch.fft.irfft2(Z, s=(H, W)) + params.mean.to(dt)[..., None, None]
     z = torch.fft.irfft2(Z, s=(H, W))
     if params.basis is not None:

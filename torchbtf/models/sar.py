@@ -49,6 +49,7 @@ from .spectral import (
     DEFAULT_NOISE,
     MOISAN_ROUNDS,
     _half_spectrum_noise,
+    _moisan_covariance,
     check_noise_kind,
     fit_colour_band,
     kl_basis,
@@ -56,6 +57,7 @@ from .spectral import (
     kl_inverse,
     match_plane_power,
     moisan_crop_density,
+    optimal_smooth_share,
     periodic_component,
     plane_power,
 )
@@ -99,10 +101,17 @@ RADIAL_MAX_DB = 40.0
 BAND_ROUNDS = 2
 BAND_GRID = 96
 # Share of the crop's smooth-part variance (Moisan) put into the lowest ring of the band fit; the
-# rest the calibration spreads over every ring. Measured on benchmarks/real_textures.py: 0 gave
-# 1.23 / 1.20 / 2.08 / 1.49 dB (native/upsample2/blur/jpeg), 1 gave 1.19 / 1.11 / 1.83 / 1.40
-# with two crops' std at 0.89x, 0.5 gives 1.20 / 1.11 / 1.92 / 1.44 with every std in 0.9-1.1.
-BAND_SMOOTH_SHARE = 0.5
+# rest the calibration spreads over every ring. None: per image, the share of least ring-dB cost
+# (spectral.optimal_smooth_share). A fixed 0.5 (the earlier default, with a step-down to 0.25 / 0
+# where the variance sat in few frequencies, a guard against a few draws' std scattering that the
+# power-matched random-phase draws no longer need): SAR mean over the cases of
+# benchmarks/real_textures.py / real_textures_heldout.py 1.32 / 1.49 dB; 0.5 without the
+# step-down 1.08 / 1.33; the least-cost share 0.98 / 1.27 (docs/real_textures_heldout.md).
+BAND_SMOOTH_SHARE: float | None = None
+# A density that puts a plane's variance in fewer than this many effective frequencies (_spread)
+# makes the std of a Gaussian (or not power-matched) draw scatter by about 1 / (2 sqrt(n)): the
+# multiscale crossover avoids such candidates (multiscale.fit_blend_scaled).
+BAND_MIN_SPREAD = 15.0
 BAND_FORMS = ("matrix", "gains")
 # The crop's Moisan spectrum as the colour matrix factor's target (fit_colour_band's ``fine``):
 # off. Measured on benchmarks/real_textures.py (4 colour crops, 3 rounds): the distance of a
@@ -111,14 +120,6 @@ BAND_FORMS = ("matrix", "gains")
 # median rose on native (0.87 → 0.98: immunohistochemistry 0.71 → 0.93, worse on both
 # measures) and JPEG (0.85 → 0.99). The per-component gains (grey crops) use it (MOISAN_ROUNDS).
 COLOUR_MOISAN = False
-# The colour matrix factor matches the lowest ring (with the smooth share) exactly: on crops whose
-# variance then sits in a handful of frequencies (coffee: half of it at |f| = 1/96) a few draws'
-# std scatters. Measured on coffee blur (96², 4 seeds): share 0.5 / 0.25 / 0 gave spread 9-10 /
-# 11-13 / 13-30 and worst 4-draw std 0.86 / 0.87 / 0.90x (32 draws: 0.97 / 0.97 / 0.98x). The
-# share steps down these values until every plane's spread (effective number of frequencies,
-# _spread) is at least BAND_MIN_SPREAD (docs/real_textures.md).
-BAND_MIN_SPREAD = 15.0
-BAND_SHARE_FALLBACK = (0.25, 0.0)
 # With stabilize, a fit whose density (σ² / |Λ|², before the band factor) is concentrated in far
 # fewer frequencies than the periodic planes' periodogram (_spread, scaled to the image's size:
 # below SPREAD_FRACTION of it) is shrunk until it is not. A shrink that stops at the region's
@@ -1847,8 +1848,7 @@ class SAREstimator(nn.Module):
         (:func:`~torchbtf.models.spectral.fit_colour_band`, as the CAR's and GMRF's), then one
         amplitude per plane folded into its rows: the exact per-plane variance, always feasible
         (no shrink to calibrate). A share of the crop's smooth part goes into the lowest ring
-        (``BAND_SMOOTH_SHARE``, stepped down where the variance would sit in fewer than
-        ``BAND_MIN_SPREAD`` frequencies: ``info["band_smooth_share"]``). Median spectrum
+        (``band_smooth_share``: ``info["band_smooth_share"]``). Median spectrum
         distance on ``benchmarks/real_textures.py`` and the held-out crop: docs/real_textures.md.
         153 floats per image (612 B). ``"gains"`` (and one plane or a diagonal support whatever
         the form): per colour component (the KL basis of the periodic planes,
@@ -1859,7 +1859,9 @@ class SAREstimator(nn.Module):
     band_smooth_share : float, optional
         Share of the crop's smooth-part variance (Moisan: what its periodic component lacks) that
         the band fit puts into the lowest ring; the calibration spreads the rest over every ring.
-        Default ``BAND_SMOOTH_SHARE`` (0.5).
+        Default ``BAND_SMOOTH_SHARE`` (``None``: per image, and per colour component for the
+        gains, the share of least ring-dB cost,
+        :func:`~torchbtf.models.spectral.optimal_smooth_share`; ``info["band_smooth_share"]``).
     band_moisan : bool or int
         For the per-component gains of a crop within the band grid: fit them so that the model's
         crops, not its density, have the crop's Moisan ring powers
@@ -1913,7 +1915,7 @@ class SAREstimator(nn.Module):
             raise ValueError(f"band_form must be one of {BAND_FORMS}, got {band_form!r}")
         self.band_form = band_form
         if band_smooth_share is not None and not 0 <= float(band_smooth_share) <= 1:
-            raise ValueError(f"band_smooth_share must be in [0, 1], got {band_smooth_share!r}")
+            raise ValueError(f"band_smooth_share must be in [0, 1] or None, got {band_smooth_share!r}")
         self.band_smooth_share = BAND_SMOOTH_SHARE if band_smooth_share is None else float(band_smooth_share)
         if isinstance(band_moisan, bool):
             band_moisan = MOISAN_ROUNDS if band_moisan else 0
@@ -2070,9 +2072,15 @@ class SAREstimator(nn.Module):
         def fit_band(coef, sigma2):
             if not ring_target:
                 cz, cr = comps(z), comps(z_raw)
-                extra = cr.pow(2).mean((-2, -1)) - cz.pow(2).mean((-2, -1))  # the crop's smooth part
-                ring_target.append(_ring_target(cz.reshape(B * C, 1, *z.shape[-2:]),
-                                                self.band_smooth_share * extra.reshape(-1)))
+                extra = (cr.pow(2).mean((-2, -1)) - cz.pow(2).mean((-2, -1))).reshape(-1)  # the crop's smooth part
+                t0, wt = _ring_target(cz.reshape(B * C, 1, *z.shape[-2:]))
+                share = self.band_smooth_share
+                if share is None:
+                    share = optimal_smooth_share(t0, wt, extra, z.shape[-2] * z.shape[-1])
+                    info["band_smooth_share"] = share.reshape(B, C).tolist()
+                t0 = t0.clone()
+                t0[:, 0] += share * extra.clamp_min(0) * (z.shape[-2] * z.shape[-1]) / wt[0].clamp_min(1e-300)
+                ring_target.append((t0, wt))
             tg = ring_target[0]
             # Uᵀ Λ^{-1} (the components' filters) and its |.|² on the coarse grid: the same in every round.
             if _is_diagonal(support):
@@ -2119,7 +2127,7 @@ class SAREstimator(nn.Module):
             t0, wt = tg
             for _ in range(self.band_moisan):
                 Sf = base * radial_gain(g.reshape(B * C, -1), ff)
-                cov = torch.fft.irfft2(Sf, s=(H2, W2))[:, None, None]
+                cov = _moisan_covariance(Sf, bgrid)[:, None, None]
                 Kc = moisan_crop_density(cov, *bgrid)[:, 0, 0, :, : bgrid[1] // 2 + 1].real
                 Kk, Sk = _ring_means(Kc, ti, tw)[0], _ring_means(Sf[:, ::2, ::2], ti, tw)[0]
                 add = Sk + t0 - Kk
@@ -2128,31 +2136,21 @@ class SAREstimator(nn.Module):
                                     ).reshape(B, C, -1)
             return g
 
-        def fit_colour(coef, sigma2, share, i=slice(None)):
+        def fit_colour(coef, sigma2, share, shares, i=slice(None)):
             # Ring cross-spectra of M Λ^{-1} Σ^{1/2} matched to the periodic planes' (spectral.fit_colour_band).
             inv = _rotated_inverse(coef[i], support, bgrid)[0] if inv_band is None else inv_band[i]
             sq = sigma2[i].to(torch.float64).sqrt()[:, None, :, None, None]
             fine = None
             if COLOUR_MOISAN and bgrid == tuple(z.shape[-2:]):  # (spectral.moisan_crop_density)
                 fine = (_rotated_inverse(coef[i], support, (2 * bgrid[0], 2 * bgrid[1]))[0] * sq).permute(0, 3, 4, 1, 2)
-            R = fit_colour_band(z_raw[i], (inv * sq).permute(0, 3, 4, 1, 2), periodic=z[i], smooth_share=share[i],
-                                fine=fine, spectrum=zf[i])
+            R = fit_colour_band(z_raw[i], (inv * sq).permute(0, 3, 4, 1, 2), periodic=z[i], smooth_share=share,
+                                fine=fine, spectrum=zf[i], shares=shares)
             return R, _inverse_power(coef[i], support, grid, radial=R, rotated=inv if grid == bgrid else None)
 
         if colour:
-            share = torch.full((B,), self.band_smooth_share, dtype=torch.float64, device=coef.device)
-            radial, power = fit_colour(coef, sigma2, share)
-            # The smooth part in the lowest ring concentrates the variance in a few frequencies (each
-            # draw's std then scatters by ~1 / (2 sqrt(n))): a smaller share where n < BAND_MIN_SPREAD.
-            area = z.shape[-2] * z.shape[-1] / (grid[0] * grid[1])  # (the spread at the image's size)
-            for s in BAND_SHARE_FALLBACK:
-                low = (area * _spread(power, sigma2, grid) < BAND_MIN_SPREAD).any(1) & (share > s)
-                if not bool(low.any()):
-                    break
-                idx = low.nonzero().flatten()
-                share[idx] = s
-                radial[idx], power[idx] = fit_colour(coef, sigma2, share, idx)
-            info["band_smooth_share"] = share.tolist()
+            shares: list = []
+            radial, power = fit_colour(coef, sigma2, self.band_smooth_share, shares)
+            info["band_smooth_share"] = shares[0].tolist()
         elif band:
             radial, power = fit_band(coef, sigma2)
         if self.calibrate and colour:
@@ -2520,7 +2518,7 @@ class SARSynthesizer(nn.Module):
         def build():
             F, fac = sar_filter(params, size, dtype, self.tol, factor=True) if self.draw == "cholesky" else (
                 sar_filter(params, size, dtype, self.tol), None)
-            return F, fac, plane_power(F, size[1]) if F.dim() == 5 else None  # (one pass over F, at build)
+            return F, fac, plane_power(F, size[1], rings=True) if F.dim() == 5 else None  # (one pass over F, at build)
 
         return self._cache.fetch(key, build, self.cache_size)
 

@@ -23,6 +23,7 @@ __all__ = [
     "kl_inverse",
     "match_plane_power",
     "moisan_crop_density",
+    "optimal_smooth_share",
     "periodic_component",
     "periodic_spectrum",
     "plane_power",
@@ -230,6 +231,33 @@ def _radial_filter(radial: torch.Tensor | None, size, half: bool = False) -> tor
 # rounds (the grey crops) 0.87 / 1.11 / 1.81 / 0.85 → 0.87 / 0.96 / 1.38 / 0.85; 3 rounds
 # gain most of it (6: within 0.05 dB).
 MOISAN_ROUNDS = 3
+# Whose Moisan spectrum the rounds match to the crop's: "torus" (default), a synthesized tile of
+# the crop's size (seamless: its periodic component still loses a smooth part driven by its wrap
+# differences, which lifts a blurred tile's highest rings by 2-3 dB); "crop", a crop of the
+# model's field (its border jumps' leakage). Measured on 22 real crops x 4 versions (SAR, spec
+# medians native/upsample2/blur/JPEG): the crop view 0.54 / 0.90 / 1.19 / 0.51 dB on
+# benchmarks/real_textures.py and 0.71 / 1.29 / 1.39 / 0.58 on 14 other crops, the torus view
+# 0.53 / 0.74 / 1.06 / 0.49 and 0.51 / 1.07 / 1.28 / 0.54; the crop view fits a crop of a larger
+# synthesis better on some (brick blur 1.04 against 1.76 dB), and on smooth crops its leakage
+# estimate took the tile 7 dB below the crop's knee (cell: 2.20 against 0.39 dB).
+MOISAN_VIEW = "torus"
+MOISAN_VIEWS = ("torus", "crop")
+
+
+def _moisan_covariance(Sf: torch.Tensor, size: tuple[int, int], view: str | None = None) -> torch.Tensor:
+    """The covariance on the doubled grid ``(..., 2H, 2W)`` that :func:`moisan_crop_density` takes,
+    from the density ``Sf (..., 2H, W + 1)`` on the rfft half grid of ``(2H, 2W)``: that of the
+    stationary field (``view="crop"``) or of its tile of size ``(H, W)`` wrapped around
+    (``"torus"``: the density at the tile's own frequencies, its covariance repeated 2 × 2).
+    Default :data:`MOISAN_VIEW`."""
+    view = MOISAN_VIEW if view is None else view
+    if view not in MOISAN_VIEWS:
+        raise ValueError(f"view must be one of {MOISAN_VIEWS}, got {view!r}")
+    H, W = size
+    if view == "crop":
+        return torch.fft.irfft2(Sf, s=(2 * H, 2 * W))
+    rep = (1,) * (Sf.dim() - 2) + (2, 2)
+    return torch.fft.irfft2(Sf[..., ::2, ::2], s=(H, W)).repeat(*rep)
 
 
 def _sym_sqrt(A: torch.Tensor, inverse: bool = False, both: bool = False):
@@ -286,9 +314,67 @@ def _ring_layout(H: int, W: int, device: str):
     return idx, wt, order, counts, wt[order].sqrt()
 
 
+SHARE_STEPS = 64  # the grid of shares in [0, 1] that optimal_smooth_share searches
+
+
+def optimal_smooth_share(ring_power: torch.Tensor, ring_weight: torch.Tensor, extra: torch.Tensor, n: int,
+                 rings: int | None = None) -> torch.Tensor:
+    """The share ``t (B,)`` of a crop's smooth-part variance that the band fit puts into the lowest ring.
+
+    A stationary model cannot hold the crop's smooth part (the gradient that its Moisan periodic
+    component lacks), yet its variance is matched to the crop's. Of the excess ``E = extra``, the
+    share ``t`` goes into the lowest ring and the variance calibration spreads the rest over
+    every ring (a power gain ``u = (V + E) / (V + t E)``). ``t`` minimises the sum over the
+    metric's rings of the squared dB gaps to the periodic planes' ring powers,
+    ``dB(u (v₀ + t E) / v₀)² + (R − 1) dB(u)²``, on a grid of :data:`SHARE_STEPS` shares: little
+    excess goes where it costs least spread thin, a large one into the lowest ring (its gap grows
+    only as the log). Measured on 22 real crops × 4 versions: docs/real_textures.md.
+
+    Parameters
+    ----------
+    ring_power : Tensor
+        ``(B, K)`` ring means of the periodic planes' periodogram ``|Ẑ|² / n`` (summed over planes).
+    ring_weight : Tensor
+        ``(K,)`` frequencies per ring (conjugate twins counted twice).
+    extra : Tensor
+        ``(B,)`` the smooth-part variance (the crop's minus its periodic component's).
+    n : int
+        Pixels of the crop.
+    rings : int, optional
+        The metric's rings among the first of ``K`` (default: all but the last, the corners).
+
+    Shape:
+        ``(B, K), (K,), (B,) → (B,)`` float64.
+
+    Examples
+    --------
+    >>> w = torch.full((17,), 36.0)
+    >>> flat = torch.ones(1, 17)  # every ring the same power: spread a small excess thin
+    >>> optimal_smooth_share(flat, w, torch.tensor([0.01 * 17 * 36 / 1024]), 1024).item()
+    0.0
+    >>> low = torch.tensor([[100.0] + [0.01] * 16])  # the power in the lowest ring: put it there
+    >>> optimal_smooth_share(low, w, torch.tensor([3600 / 1024]), 1024).item()
+    1.0
+    """
+    P = ring_power.to(torch.float64)
+    K = P.shape[-1]
+    R = K - 1 if rings is None else int(rings)
+    v = P * ring_weight.to(torch.float64) / n  # the variance in each ring
+    V, v0 = v.sum(1), v[:, 0].clamp_min(1e-300)
+    E = extra.to(torch.float64).clamp_min(0)
+    valid = int(((ring_weight[:R] > 0)).sum())
+    t = torch.linspace(0, 1, SHARE_STEPS + 1, dtype=torch.float64, device=P.device)
+    u = (V + E)[:, None] / (V[:, None] + t * E[:, None]).clamp_min(1e-300)
+    d0 = 10 * torch.log10(u * (v0[:, None] + t * E[:, None]) / v0[:, None])
+    du = 10 * torch.log10(u)
+    cost = d0 ** 2 + (valid - 1) * du ** 2
+    return t[cost.argmin(1)]
+
+
 def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodic: torch.Tensor | None = None,
                     smooth_share: float | torch.Tensor | None = None, fine: torch.Tensor | None = None,
-                    rounds: int = MOISAN_ROUNDS, spectrum: torch.Tensor | None = None) -> torch.Tensor:
+                    rounds: int = MOISAN_ROUNDS, spectrum: torch.Tensor | None = None,
+                    shares: list | None = None) -> torch.Tensor:
     """The colour band-limit factor ``radial (B, K, C, C)`` of a model with synthesis filter ``Fm``.
 
     ``raw (B, C, H, W)``: the zero-mean training planes; ``Fm``: the model's synthesis filter
@@ -299,8 +385,9 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     target ``T_k`` is the ring mean of the real cross-periodogram ``Re(Ẑ_i Ẑ_j*) / N`` of the
     planes' periodic components plus, in the lowest ring, the share
     ``smooth_share`` (a float or one per image ``(B,)``; default
-    :data:`torchbtf.models.sar.BAND_SMOOTH_SHARE`) of the crop's smooth-part covariance (as the
-    SAR's gains). Fixed point on the node matrices: ``M_k ← X_k M_k`` with ``X_k`` the
+    :data:`torchbtf.models.sar.BAND_SMOOTH_SHARE`, ``None``: per image
+    :func:`optimal_smooth_share` of the planes' traces) of the crop's smooth-part covariance
+    (as the SAR's gains); ``shares``: a list the shares used ``(B,)`` are appended to. Fixed point on the node matrices: ``M_k ← X_k M_k`` with ``X_k`` the
     symmetric solution of ``X S_k X = T_k`` (``S_k``: the ring mean of ``M F Fᴴ Mᵀ``,
     ``X = S^{-1/2}(S^{1/2} T S^{1/2})^{1/2} S^{-1/2}``), exact for a density constant over a ring.
     The estimators then fold one amplitude per plane into the rows (the exact variance).
@@ -351,8 +438,13 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     T = sums / (H * W) / tw.clamp_min(1e-300)[:, None, None]
     # The crop's smooth part: the planes' covariance minus their periodic components' (Parseval).
     smooth = (torch.einsum("bihw,bjhw->bij", raw, raw) - sums.sum(1) / (H * W)) / (H * W)
-    share = torch.as_tensor(BAND_SMOOTH_SHARE if smooth_share is None else smooth_share, dtype=torch.float64,
-                            device=raw.device).expand(B)
+    share = BAND_SMOOTH_SHARE if smooth_share is None else smooth_share
+    if share is None:  # per image, from the traces (optimal_smooth_share)
+        share = optimal_smooth_share(torch.diagonal(T, dim1=-2, dim2=-1).sum(-1), tw,
+                             torch.diagonal(smooth, dim1=-2, dim2=-1).sum(-1), H * W)
+    share = torch.as_tensor(share, dtype=torch.float64, device=raw.device).expand(B)
+    if shares is not None:
+        shares.append(share)
     T[:, 0] += share[:, None, None] * smooth * (H * W) / tw[0].clamp_min(1e-300)
     bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
     # M depends on |f| only and is real: Re(M F Fᴴ Mᵀ) = M Re(F Fᴴ) Mᵀ, so the model's density is
@@ -385,7 +477,7 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
         for _ in range(int(rounds)):
             G = _radial_filter(Rt, (2 * H, 2 * W), half=True).to(torch.complex128) @ Ff
             Sf = G @ G.conj().transpose(-1, -2)  # (B, 2H, W + 1, C, C): the model's cross-spectra
-            cov = torch.fft.irfft2(Sf.permute(0, 3, 4, 1, 2), s=(2 * H, 2 * W))  # c_ij(Δ), (B, C, C, 2H, 2W)
+            cov = _moisan_covariance(Sf.permute(0, 3, 4, 1, 2), (H, W))  # c_ij(Δ), (B, C, C, 2H, 2W)
             Kc = moisan_crop_density(cov, H, W)[..., : W // 2 + 1].permute(0, 3, 4, 1, 2)
             Sk, Kk = ring_real(Sf[:, ::2, ::2]), ring_real(Kc)  # the crop's own frequencies
             # Rings with no frequency (small crops) or a non-finite gap keep their target (identity
@@ -504,31 +596,58 @@ def _phase_noise(shape, dtype, device, generator, modulus: float, explicit: bool
     return e
 
 
-def plane_power(filt: torch.Tensor, W: int) -> torch.Tensor:
+def plane_power(filt: torch.Tensor, W: int, rings: bool = False) -> torch.Tensor:
     """The power each output plane of a colour filter receives from unit white noise, DC
     excluded: ``Σ_t Σ_j |F_cj(t)|²`` over the full grid, float64 ``(B, C)`` (the half grid's
-    columns weighted by :func:`half_weights`). Shape: ``filt (B, C, C, H, W // 2 + 1)``, complex
-    or real."""
+    columns weighted by :func:`half_weights`); ``rings``: per ring of the band fit (the metric's
+    16 rings and the corners, :func:`torchbtf.models.sar._ring_index`), ``(B, C, K)``.
+    Shape: ``filt (B, C, C, H, W // 2 + 1)``, complex or real."""
     if filt.is_complex():
         r = torch.view_as_real(filt)
         a = torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1])
     else:
         a = filt.square()
     a = a.sum(2).to(torch.float64)  # (B, C, H, Wr)
+    if rings:
+        idx, wt, *_ = _ring_layout(a.shape[-2], W, str(filt.device))  # (weight 0 at DC)
+        flat = a.flatten(-2) * wt
+        return flat.new_zeros(*flat.shape[:-1], _ring_count()).index_add_(-1, idx.clamp_min(0), flat)
     a[..., 0, 0] = 0
     return (a.sum(-2) * half_weights(W, filt.device)).sum(-1)
 
 
+def _ring_count() -> int:
+    from .sar import RADIAL_NODES
+
+    return len(RADIAL_NODES)
+
+
 def match_plane_power(y: torch.Tensor, power: torch.Tensor, W: int) -> torch.Tensor:
     """Scale each plane of a half spectrum ``y (B, C, H, W // 2 + 1)`` (in place) so that its
-    power, DC excluded, is ``power (B, C)`` (:func:`plane_power` of the filter that drew it).
+    power, DC excluded, is ``power (B, C)`` (:func:`plane_power` of the filter that drew it), or
+    its power in each ring is ``power (B, C, K)`` (``plane_power(..., rings=True)``).
 
     Random-phase noise gives a one-plane field its expected power exactly; a colour filter
     mixes the planes' noises, and the cross terms of one draw leave each plane's power off by
     a few % where it sits in few frequencies (a blurred coffee crop: 4-draw std 0.89x). One
-    scalar per plane and draw removes that, keeping the draw's spectral shape and phases.
+    scalar per plane and draw removes that, keeping the draw's spectral shape and phases. Per
+    ring, it also keeps the draw's radial profile: where a plane's variance sits in the lowest
+    ring's handful of frequencies (a crop's shading), one scalar set by that ring's scatter
+    moved every other ring of a draw too (a cheek of chelsea, JPEG: rings 2-15 1.3 dB low on
+    4 draws).
     """
     r = torch.view_as_real(y)
+    if power.dim() == 3:
+        H = y.shape[-2]
+        idx, wt, *_ = _ring_layout(H, W, str(y.device))
+        ri = idx.clamp_min(0)
+        a = torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1]).flatten(-2).to(torch.float64) * wt
+        got = a.new_zeros(*a.shape[:-1], power.shape[-1]).index_add_(-1, ri, a)
+        p = power.to(torch.float64)
+        scale = torch.where((p > 0) & (got > 0), (p / got.clamp_min(1e-300)).sqrt(), torch.ones_like(p))
+        s = scale[..., ri]
+        s[..., idx < 0] = 1.0  # DC: the mean's (or the exact field's own term)
+        return y.mul_(s.reshape(y.shape).to(r.dtype))
     # Σ w |y|² without a temporary: twice the whole half grid, less the self-conjugate columns once, less DC.
     got = 2 * torch.linalg.vector_norm(r, dim=(-3, -2, -1), dtype=torch.float64) ** 2
     got -= torch.linalg.vector_norm(r[..., 0, :], dim=(-2, -1), dtype=torch.float64) ** 2
@@ -538,4 +657,3 @@ def match_plane_power(y: torch.Tensor, power: torch.Tensor, W: int) -> torch.Ten
     scale = (power.to(torch.float64) / got.clamp_min(1e-300)).sqrt()
     scale = torch.where(power > 0, scale, torch.ones_like(scale)).to(r.dtype)
     return y.mul_(scale[..., None, None])
-
