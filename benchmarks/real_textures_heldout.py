@@ -24,9 +24,10 @@ import numpy as np
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from real_textures import Model, _metrics, _stds, random_phase
+from _util import table
+from real_textures import Model, _metrics, _stds, random_phase, worst
 
-from torchbtf.textures import _degrade
+from torchbtf.textures import DEGRADATIONS, _degrade
 
 # name -> (skimage.data loader, top row, left column, height, width)
 CROPS = {
@@ -77,7 +78,7 @@ def main(argv=None) -> None:
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     names, models = a.crops.split(","), a.models.split(",")
-    degs = ["native", "upsample2", "blur", "jpeg"]
+    degs = DEGRADATIONS
     rows = []
     for n in names:
         for deg in degs:
@@ -91,9 +92,8 @@ def main(argv=None) -> None:
                     t = time.perf_counter(); p = M.fit(x); t = time.perf_counter() - t
                     ys = [M.sample(p, x.shape[-2:], torch.Generator().manual_seed(s)) for s in range(4)]
                     fin = all(bool(torch.isfinite(y).all()) for y in ys)
-                    r = (torch.stack([_stds(y) for y in ys]).mean(0) / sx)
+                    wr = worst((torch.stack([_stds(y) for y in ys]).mean(0) / sx).tolist())
                     spec = statistics.fmean(_metrics(y, x)["spectrum_db"] for y in ys)
-                    wr = float(r[(r.log().abs()).argmax()])
                     flag = "!" if (wr < 0.9 or wr > 1.1 or not fin) else " "
                     line += f" | {mn} {spec:5.2f} {wr:4.2f}{flag} {1e3*t:5.0f}ms"
                     rows.append((n, deg, mn, spec, wr, fin))
@@ -101,12 +101,14 @@ def main(argv=None) -> None:
                     line += f" | {mn} ERR {type(e).__name__}: {str(e)[:60]}"
                     rows.append((n, deg, mn, float('nan'), float('nan'), False))
             print(line, flush=True)
+    summary = []
     for mn in models:
         for deg in degs:
-            v = [r[3] for r in rows if r[2] == mn and r[1] == deg]
-            bad = [r for r in rows if r[2] == mn and r[1] == deg and not (0.9 <= r[4] <= 1.1 and r[5])]
-            print(f"{mn:5s} {deg:9s} median spec {statistics.median(v):.2f}  outside {len(bad)}/{len(v)}")
-
+            sel = [r for r in rows if r[2] == mn and r[1] == deg]
+            bad = sum(not (0.9 <= r[4] <= 1.1 and r[5]) for r in sel)
+            summary.append([mn, deg, f"{statistics.median(r[3] for r in sel):.2f}", f"{bad}/{len(sel)}"])
+    print()
+    print(table(summary, ["model", "version", "median spec [dB]", "cases outside 0.9–1.1 (or failed)"]))
 
 if __name__ == "__main__":
     main()

@@ -171,9 +171,12 @@ def test_moisan_crop_density_is_the_expected_crop_periodogram():
 def test_band_fit_matches_a_blurred_crops_moisan_spectrum(monkeypatch):
     # A grey blurred crop: with the correction rounds the model's crops have the crop's Moisan
     # ring powers at the high rings (spectral.moisan_crop_density); without, they are 2-4 dB above.
-    from torchbtf.models import sar
+    # (The crop view of the rounds, spectral.MOISAN_VIEW = "crop"; the default fits the tiles.)
+    from torchbtf.models import sar, spectral
     from torchbtf.models.spectral import moisan_crop_density, periodic_component
     from torchbtf.textures import real_texture
+
+    monkeypatch.setattr(spectral, "MOISAN_VIEW", "crop")
 
     x = real_texture("grass", "blur", 64, crop=0, dtype=torch.float64)
     z = periodic_component(x - x.mean())
@@ -194,9 +197,12 @@ def test_gmrf_colour_band_fit_matches_a_blurred_crops_moisan_spectrum(monkeypatc
     # A colour blurred crop (gmrf.COLOUR_MOISAN): the central crops of a 4x larger synthesis have
     # the crop's Moisan ring powers at the high rings, per colour plane (mean gap 0.66 dB over
     # rings 8-16, 16 draws); with the factor fitted to the Moisan spectrum itself, 2.7 dB above.
-    from torchbtf.models import gmrf, sar
+    # (The crop view of the rounds, spectral.MOISAN_VIEW = "crop"; the default fits the tiles.)
+    from torchbtf.models import gmrf, sar, spectral
     from torchbtf.models.spectral import periodic_component
     from torchbtf.textures import real_texture
+
+    monkeypatch.setattr(spectral, "MOISAN_VIEW", "crop")
 
     x = real_texture("immunohistochemistry", "blur", 64, crop=0, dtype=torch.float64)
     ti, tw = sar._ring_index(sar._radial_freq((64, 64), x.device), 64)

@@ -395,8 +395,9 @@ class GMRFEstimator(nn.Module):
         variance calibration. A 3-neighbour GMRF's density is nearly flat; a blurred or
         upsampled image loses 30-90 dB towards Nyquist (measured without it: 7-21 dB median
         spectrum distance, docs/real_textures.md). For crops within the 96² band grid the fit
-        targets the crop's Moisan spectrum (the model's crops have it, not its density:
-        :func:`torchbtf.models.spectral.moisan_crop_density`), grey and colour.
+        targets the crop's Moisan spectrum (the model's tiles of the crop's size have it, not its
+        density: :func:`torchbtf.models.spectral.moisan_crop_density`,
+        :data:`~torchbtf.models.spectral.MOISAN_VIEW`), grey and colour.
 
     Shape:
         ``forward(x)``: ``x (B, C, H, W)`` → :class:`GMRFParams` batched over B, in x's dtype.

@@ -49,6 +49,7 @@ from .spectral import (
     DEFAULT_NOISE,
     MOISAN_ROUNDS,
     _half_spectrum_noise,
+    _lift_lowest_ring,
     _moisan_covariance,
     check_noise_kind,
     fit_colour_band,
@@ -633,7 +634,7 @@ def _ring_target(z: torch.Tensor, extra: torch.Tensor | None = None) -> tuple[to
     ti, tw = _ring_index(_radial_freq((H, W), z.device), W)
     target, wt = _ring_means(P, ti, tw)
     if extra is not None:
-        target[:, 0] += extra.to(torch.float64).clamp_min(0) * (H * W) / wt[0].clamp_min(1e-300)
+        target = _lift_lowest_ring(target, wt, extra.to(torch.float64).clamp_min(0), H * W)
     return target, wt
 
 
@@ -1864,7 +1865,8 @@ class SAREstimator(nn.Module):
         :func:`~torchbtf.models.spectral.optimal_smooth_share`; ``info["band_smooth_share"]``).
     band_moisan : bool or int
         For the per-component gains of a crop within the band grid: fit them so that the model's
-        crops, not its density, have the crop's Moisan ring powers
+        tiles of the crop's size (or its crops: :data:`~torchbtf.models.spectral.MOISAN_VIEW`), not
+        its density, have the crop's Moisan ring powers
         (:func:`~torchbtf.models.spectral.moisan_crop_density`, ``MOISAN_ROUNDS`` rounds, or this
         many for an int; a blurred crop's Moisan spectrum is 2-4 dB above the material's at the
         highest rings). Default True; the coherent multiscale model's coarser levels take 1 round.
@@ -2078,9 +2080,8 @@ class SAREstimator(nn.Module):
                 if share is None:
                     share = optimal_smooth_share(t0, wt, extra, z.shape[-2] * z.shape[-1])
                     info["band_smooth_share"] = share.reshape(B, C).tolist()
-                t0 = t0.clone()
-                t0[:, 0] += share * extra.clamp_min(0) * (z.shape[-2] * z.shape[-1]) / wt[0].clamp_min(1e-300)
-                ring_target.append((t0, wt))
+                n = z.shape[-2] * z.shape[-1]
+                ring_target.append((_lift_lowest_ring(t0, wt, share * extra.clamp_min(0), n), wt))
             tg = ring_target[0]
             # Uᵀ Λ^{-1} (the components' filters) and its |.|² on the coarse grid: the same in every round.
             if _is_diagonal(support):
@@ -2136,20 +2137,17 @@ class SAREstimator(nn.Module):
                                     ).reshape(B, C, -1)
             return g
 
-        def fit_colour(coef, sigma2, share, shares, i=slice(None)):
+        if colour:
             # Ring cross-spectra of M Λ^{-1} Σ^{1/2} matched to the periodic planes' (spectral.fit_colour_band).
-            inv = _rotated_inverse(coef[i], support, bgrid)[0] if inv_band is None else inv_band[i]
-            sq = sigma2[i].to(torch.float64).sqrt()[:, None, :, None, None]
+            inv = _rotated_inverse(coef, support, bgrid)[0] if inv_band is None else inv_band
+            sq = sigma2.to(torch.float64).sqrt()[:, None, :, None, None]
             fine = None
             if COLOUR_MOISAN and bgrid == tuple(z.shape[-2:]):  # (spectral.moisan_crop_density)
-                fine = (_rotated_inverse(coef[i], support, (2 * bgrid[0], 2 * bgrid[1]))[0] * sq).permute(0, 3, 4, 1, 2)
-            R = fit_colour_band(z_raw[i], (inv * sq).permute(0, 3, 4, 1, 2), periodic=z[i], smooth_share=share,
-                                fine=fine, spectrum=zf[i], shares=shares)
-            return R, _inverse_power(coef[i], support, grid, radial=R, rotated=inv if grid == bgrid else None)
-
-        if colour:
+                fine = (_rotated_inverse(coef, support, (2 * bgrid[0], 2 * bgrid[1]))[0] * sq).permute(0, 3, 4, 1, 2)
             shares: list = []
-            radial, power = fit_colour(coef, sigma2, self.band_smooth_share, shares)
+            radial = fit_colour_band(z_raw, (inv * sq).permute(0, 3, 4, 1, 2), periodic=z, fine=fine, spectrum=zf,
+                                     smooth_share=self.band_smooth_share, shares=shares)
+            power = _inverse_power(coef, support, grid, radial=radial, rotated=inv if grid == bgrid else None)
             info["band_smooth_share"] = shares[0].tolist()
         elif band:
             radial, power = fit_band(coef, sigma2)

@@ -317,8 +317,16 @@ def _ring_layout(H: int, W: int, device: str):
 SHARE_STEPS = 64  # the grid of shares in [0, 1] that optimal_smooth_share searches
 
 
+def _lift_lowest_ring(target: torch.Tensor, ring_weight: torch.Tensor, extra: torch.Tensor, n: int) -> torch.Tensor:
+    """``target (B, K, ...)`` (ring means of ``|Ẑ|² / n``) with the variance ``extra (B, ...)`` added to
+    its lowest ring (a new tensor): the band fits' place for the crop's smooth part."""
+    out = target.clone()
+    out[:, 0] += extra.to(out.dtype) * n / ring_weight[0].clamp_min(1e-300)
+    return out
+
+
 def optimal_smooth_share(ring_power: torch.Tensor, ring_weight: torch.Tensor, extra: torch.Tensor, n: int,
-                 rings: int | None = None) -> torch.Tensor:
+                         rings: int | None = None) -> torch.Tensor:
     """The share ``t (B,)`` of a crop's smooth-part variance that the band fit puts into the lowest ring.
 
     A stationary model cannot hold the crop's smooth part (the gradient that its Moisan periodic
@@ -328,7 +336,7 @@ def optimal_smooth_share(ring_power: torch.Tensor, ring_weight: torch.Tensor, ex
     metric's rings of the squared dB gaps to the periodic planes' ring powers,
     ``dB(u (v₀ + t E) / v₀)² + (R − 1) dB(u)²``, on a grid of :data:`SHARE_STEPS` shares: little
     excess goes where it costs least spread thin, a large one into the lowest ring (its gap grows
-    only as the log). Measured on 22 real crops × 4 versions: docs/real_textures.md.
+    only as the log). Measured on 22 real crops × 4 versions: docs/real_textures_heldout.md.
 
     Parameters
     ----------
@@ -362,7 +370,7 @@ def optimal_smooth_share(ring_power: torch.Tensor, ring_weight: torch.Tensor, ex
     v = P * ring_weight.to(torch.float64) / n  # the variance in each ring
     V, v0 = v.sum(1), v[:, 0].clamp_min(1e-300)
     E = extra.to(torch.float64).clamp_min(0)
-    valid = int(((ring_weight[:R] > 0)).sum())
+    valid = int((ring_weight[:R] > 0).sum())
     t = torch.linspace(0, 1, SHARE_STEPS + 1, dtype=torch.float64, device=P.device)
     u = (V + E)[:, None] / (V[:, None] + t * E[:, None]).clamp_min(1e-300)
     d0 = 10 * torch.log10(u * (v0[:, None] + t * E[:, None]) / v0[:, None])
@@ -387,8 +395,9 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     ``smooth_share`` (a float or one per image ``(B,)``; default
     :data:`torchbtf.models.sar.BAND_SMOOTH_SHARE`, ``None``: per image
     :func:`optimal_smooth_share` of the planes' traces) of the crop's smooth-part covariance
-    (as the SAR's gains); ``shares``: a list the shares used ``(B,)`` are appended to. Fixed point on the node matrices: ``M_k ← X_k M_k`` with ``X_k`` the
-    symmetric solution of ``X S_k X = T_k`` (``S_k``: the ring mean of ``M F Fᴴ Mᵀ``,
+    (as the SAR's gains); ``shares``: a list the shares used ``(B,)`` are appended to. Fixed
+    point on the node matrices: ``M_k ← X_k M_k`` with ``X_k`` the symmetric solution of
+    ``X S_k X = T_k`` (``S_k``: the ring mean of ``M F Fᴴ Mᵀ``,
     ``X = S^{-1/2}(S^{1/2} T S^{1/2})^{1/2} S^{-1/2}``), exact for a density constant over a ring.
     The estimators then fold one amplitude per plane into the rows (the exact variance).
     ``periodic``: the planes' periodic components when already computed (or the planes
@@ -402,7 +411,8 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     the gap between the model's density and its crops' expected Moisan spectrum
     (``T ← ring(S) + T⁰ − ring(K(S))``, or the congruence ``T ← X ring(S) X`` with
     ``X ring(K(S)) X = T⁰`` where that difference is not positive definite) and the factor refitted:
-    the model's crops then have the crop's Moisan spectrum.
+    the model's tiles of the crop's size (:data:`MOISAN_VIEW` ``"torus"``, default) or its crops
+    (``"crop"``) then have the crop's Moisan spectrum.
     """
     from .sar import (
         BAND_GRID,
@@ -441,11 +451,11 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     share = BAND_SMOOTH_SHARE if smooth_share is None else smooth_share
     if share is None:  # per image, from the traces (optimal_smooth_share)
         share = optimal_smooth_share(torch.diagonal(T, dim1=-2, dim2=-1).sum(-1), tw,
-                             torch.diagonal(smooth, dim1=-2, dim2=-1).sum(-1), H * W)
+                                     torch.diagonal(smooth, dim1=-2, dim2=-1).sum(-1), H * W)
     share = torch.as_tensor(share, dtype=torch.float64, device=raw.device).expand(B)
     if shares is not None:
         shares.append(share)
-    T[:, 0] += share[:, None, None] * smooth * (H * W) / tw[0].clamp_min(1e-300)
+    T = _lift_lowest_ring(T, tw, share[:, None, None] * smooth, H * W)
     bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
     # M depends on |f| only and is real: Re(M F Fᴴ Mᵀ) = M Re(F Fᴴ) Mᵀ, so the model's density is
     # summed over each distinct |f| of the band grid once (sar._radial_fit_setup), and every
@@ -596,6 +606,21 @@ def _phase_noise(shape, dtype, device, generator, modulus: float, explicit: bool
     return e
 
 
+@functools.lru_cache(maxsize=16)
+def _ring_of(H: int, W: int, device: str) -> torch.Tensor:
+    """Each half-grid frequency's ring of :func:`_ring_layout`, DC as one more ring ``K`` (cached)."""
+    idx, _, _, counts, _ = _ring_layout(H, W, device)
+    return torch.where(idx < 0, len(counts), idx)
+
+
+def _ring_sums(a: torch.Tensor, W: int) -> torch.Tensor:
+    """``Σ w a`` over each ring of the band fit (:func:`_ring_layout`, DC left out) of a power
+    ``a (..., H, W // 2 + 1)`` on the rfft half grid, twins counted twice: float64 ``(..., K)``."""
+    idx, wt, _, counts, _ = _ring_layout(a.shape[-2], W, str(a.device))  # (weight 0 at DC)
+    flat = a.flatten(-2).to(torch.float64) * wt
+    return flat.new_zeros(*flat.shape[:-1], len(counts)).index_add_(-1, idx.clamp_min(0), flat)
+
+
 def plane_power(filt: torch.Tensor, W: int, rings: bool = False) -> torch.Tensor:
     """The power each output plane of a colour filter receives from unit white noise, DC
     excluded: ``Σ_t Σ_j |F_cj(t)|²`` over the full grid, float64 ``(B, C)`` (the half grid's
@@ -609,17 +634,9 @@ def plane_power(filt: torch.Tensor, W: int, rings: bool = False) -> torch.Tensor
         a = filt.square()
     a = a.sum(2).to(torch.float64)  # (B, C, H, Wr)
     if rings:
-        idx, wt, *_ = _ring_layout(a.shape[-2], W, str(filt.device))  # (weight 0 at DC)
-        flat = a.flatten(-2) * wt
-        return flat.new_zeros(*flat.shape[:-1], _ring_count()).index_add_(-1, idx.clamp_min(0), flat)
+        return _ring_sums(a, W)
     a[..., 0, 0] = 0
     return (a.sum(-2) * half_weights(W, filt.device)).sum(-1)
-
-
-def _ring_count() -> int:
-    from .sar import RADIAL_NODES
-
-    return len(RADIAL_NODES)
 
 
 def match_plane_power(y: torch.Tensor, power: torch.Tensor, W: int) -> torch.Tensor:
@@ -638,16 +655,13 @@ def match_plane_power(y: torch.Tensor, power: torch.Tensor, W: int) -> torch.Ten
     """
     r = torch.view_as_real(y)
     if power.dim() == 3:
-        H = y.shape[-2]
-        idx, wt, *_ = _ring_layout(H, W, str(y.device))
-        ri = idx.clamp_min(0)
-        a = torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1]).flatten(-2).to(torch.float64) * wt
-        got = a.new_zeros(*a.shape[:-1], power.shape[-1]).index_add_(-1, ri, a)
+        got = _ring_sums(torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1]), W)
         p = power.to(torch.float64)
         scale = torch.where((p > 0) & (got > 0), (p / got.clamp_min(1e-300)).sqrt(), torch.ones_like(p))
-        s = scale[..., ri]
-        s[..., idx < 0] = 1.0  # DC: the mean's (or the exact field's own term)
-        return y.mul_(s.reshape(y.shape).to(r.dtype))
+        # DC (index K: the mean's, or the exact field's own term) keeps its value; the scales are
+        # gathered in y's precision (casting before the gather: the same values, a quarter of the work).
+        scale = torch.cat([scale, torch.ones_like(scale[..., :1])], -1).to(r.dtype)
+        return y.mul_(scale[..., _ring_of(y.shape[-2], W, str(y.device))].reshape(y.shape))
     # Σ w |y|² without a temporary: twice the whole half grid, less the self-conjugate columns once, less DC.
     got = 2 * torch.linalg.vector_norm(r, dim=(-3, -2, -1), dtype=torch.float64) ** 2
     got -= torch.linalg.vector_norm(r[..., 0, :], dim=(-2, -1), dtype=torch.float64) ** 2
