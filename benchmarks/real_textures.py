@@ -327,7 +327,9 @@ def _before() -> list[str]:
 
 
 DOCS = Path(__file__).resolve().parent.parent / "docs"
-NOTES = (("Eighth round: held-out crops; the smooth share, ring-matched draws, the tile's Moisan view",
+NOTES = (("Ninth round: the Moisan rounds for every model and size, in closed form; every draw at its power",
+          DOCS / "real_textures_ninth.md"),
+         ("Eighth round: held-out crops; the smooth share, ring-matched draws, the tile's Moisan view",
           DOCS / "real_textures_heldout.md"),
          ("Seventh round: the 256² fit's time", DOCS / "real_textures_speed.md"),
          ("Sixth round: random-phase draws, the CAR's variance target, calibration on the crop's lattice",

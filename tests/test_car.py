@@ -444,3 +444,83 @@ def test_noise_calibration_on_the_half_grid_is_the_full_grid_sum(size, window):
     err = calibrate_noise_cov(coef, cov, sup, size, torch.ones(2, 3, dtype=torch.float64), iters=0,
                               window=window, radial=radial)[1]
     torch.testing.assert_close(1 + err, ref, atol=1e-14, rtol=1e-13)
+
+
+
+@pytest.mark.parametrize("name", ["grass", "immunohistochemistry"])
+def test_spectral_draws_fit_the_crops_moisan_spectrum_with_their_tiles(name, monkeypatch, moisan_ring_gap):
+    # A blurred crop's CAR fit is drawn by its spectrum (a seamless tile). Its band factor is
+    # fitted so that those tiles have the crop's Moisan ring powers (car.BAND_MOISAN): measured on
+    # 64² crops, 8 draws, the high rings' mean gap grass 3.19 -> 1.36 dB, immunohistochemistry
+    # 2.78 -> 1.14, the spectrum distance 2.35 -> 1.23 and 1.36 -> 0.91 dB.
+    from torchbtf.metrics import power_spectrum_distance
+    from torchbtf.models import car
+    from torchbtf.models.car import car_synthesis_method
+    from torchbtf.textures import real_texture
+
+    x = real_texture(name, "blur", 64, dtype=F64)
+    gap, dist = {}, {}
+    for on in (False, True):
+        monkeypatch.setattr(car, "BAND_MOISAN", on)
+        p = CAREstimator(stabilize=True)(x)
+        assert bool(car_synthesis_method(p.coef, p.support).all())
+        ys = torch.cat([CARSynthesizer()(p, (64, 64), generator=_gen(s)) for s in range(8)])
+        gap[on] = moisan_ring_gap(ys, x)
+        dist[on] = float(power_spectrum_distance(ys.clamp(0, 1), x.expand_as(ys)).mean())
+    assert gap[False] > 2.0 and gap[True] < 0.6 * gap[False], gap
+    assert dist[True] < dist[False] - 0.3, dist
+
+
+def test_spectral_colour_draws_are_matched_to_their_power_per_ring():
+    # A colour filter mixes the planes' random-phase noises; one draw's cross terms left a plane a
+    # few % off where its power sits in few frequencies (blurred coffee, 96²: 4-draw std 0.90x).
+    # Each plane of a draw now has the filter's ring powers, so its calibrated variance, exactly.
+    from torchbtf.models.car import (
+        car_spectral_filter,
+        car_spectral_power,
+        car_synthesis_method,
+    )
+    from torchbtf.textures import real_texture
+
+    x = real_texture("coffee", "blur", 64, dtype=F64)
+    p = CAREstimator(stabilize=True)(x)
+    assert bool(car_synthesis_method(p.coef, p.support).all()) and x.shape[1] == 3
+    ys = torch.cat([CARSynthesizer()(p, (64, 64), generator=_gen(s)) for s in range(4)])
+    ratio = ys.std((-2, -1)) / x.std((-2, -1))
+    torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=1e-6, rtol=0)
+    F = car_spectral_filter(p, (64, 64))
+    P = car_spectral_power(F, 64)
+    assert P.shape == (1, 3, 17)
+    # Without the match (Gaussian noise through the same filter) the draws scatter.
+    yg = torch.cat([CARSynthesizer(noise_kind="gaussian")(p, (64, 64), generator=_gen(s)) for s in range(4)])
+    assert float((yg.std((-2, -1)) / x.std((-2, -1)) - 1).abs().max()) > 0.02
+
+
+def test_recursion_draws_have_the_windows_expected_ring_powers():
+    # A native colour crop is drawn by the causal recursion (Gaussian noise in the pixel domain):
+    # on a shaded 64² coffee crop each draw's std scattered by 12 % per plane (8 draws, measured).
+    # With noise_kind="phase" (default) each plane of the window is matched to the window's
+    # expected ring powers (car_window_power: the density through the window's Fejér kernels),
+    # whose sum is the variance the estimator calibrated: every draw has the crop's std. (One
+    # scalar per plane instead moved every ring with the lowest one's luck: CAR medians on
+    # benchmarks/real_textures.py native / JPEG 0.63 / 0.59 -> 0.72 / 0.69 dB; per ring 0.65 / 0.60.)
+    from torchbtf.models.car import car_synthesis_method, car_window_power, car_window_variance
+    from torchbtf.textures import real_texture
+
+    x = real_texture("coffee", "native", 64, dtype=F64)
+    p = CAREstimator(stabilize=True)(x)
+    assert not bool(car_synthesis_method(p.coef, p.support).any())
+    P = car_window_power(p, (64, 64))
+    assert P.shape == (1, 3, 17)
+    torch.testing.assert_close(P.sum(-1) / 64 ** 4, car_window_variance(p, (64, 64)), rtol=2e-3, atol=0)
+    torch.testing.assert_close(car_window_variance(p, (64, 64)), x.var((-2, -1), correction=0), rtol=1e-9, atol=0)
+    ys = torch.cat([CARSynthesizer()(p, (64, 64), generator=_gen(s)) for s in range(4)])
+    ratio = ys.std((-2, -1)) / x.std((-2, -1))
+    torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=2e-3, rtol=0)
+    assert float(ratio.std(0).max()) < 1e-9  # the same in every draw
+    yg = torch.cat([CARSynthesizer(noise_kind="gaussian")(p, (64, 64), generator=_gen(s)) for s in range(8)])
+    assert float((yg.std((-2, -1)) / x.std((-2, -1))).std(0).min()) > 0.05
+    # At another size: that window's expected variance, not the crop's.
+    big = car_synthesize(p, (96, 80), generator=_gen(9))
+    torch.testing.assert_close(big.var((-2, -1), correction=0), car_window_variance(p, (96, 80)).to(big.dtype),
+                               rtol=2e-3, atol=0)

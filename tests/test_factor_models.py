@@ -220,3 +220,47 @@ def test_gmrf_colour_band_fit_matches_a_blurred_crops_moisan_spectrum(monkeypatc
                         [..., 96:160, 96:160] for s in range(16)])
         gaps[on] = (10 * torch.log10(rings(ys).mean(0, keepdim=True) / target)).abs()[0, :, 8:16]
     assert float(gaps[False].mean()) > 1.5 and float(gaps[True].mean()) < 0.4 * float(gaps[False].mean()), gaps
+
+
+@pytest.mark.parametrize("name", ["immunohistochemistry", "hubble_deep_field"])
+def test_sar_colour_band_fit_matches_a_blurred_crops_moisan_spectrum_with_its_tiles(name, monkeypatch,
+                                                                                     moisan_ring_gap):
+    # A colour blurred crop (sar.COLOUR_MOISAN, the torus view): the SAR's tiles have the crop's
+    # Moisan ring powers at the high rings. Measured on 64² crops, 8 draws: mean gap over rings
+    # 8-16 immunohistochemistry 2.96 -> 1.36 dB, hubble 1.29 -> 0.09; spectrum distance 1.57 ->
+    # 1.05 and 1.92 -> 1.77 dB.
+    from torchbtf.metrics import power_spectrum_distance
+    from torchbtf.models import sar
+    from torchbtf.textures import real_texture
+
+    x = real_texture(name, "blur", 64, dtype=torch.float64)
+    gap, dist = {}, {}
+    for on in (False, True):
+        monkeypatch.setattr(sar, "COLOUR_MOISAN", on)
+        p = sar.SAREstimator(stabilize=True)(x)
+        ys = torch.cat([sar.SARSynthesizer()(p, (64, 64), generator=torch.Generator().manual_seed(s))
+                        for s in range(8)])
+        gap[on] = moisan_ring_gap(ys, x)
+        dist[on] = float(power_spectrum_distance(ys.clamp(0, 1), x.expand_as(ys)).mean())
+    assert gap[False] > 1.0 and gap[True] < 0.5 * gap[False], gap
+    assert dist[True] < dist[False] - 0.1, dist
+
+
+def test_a_crop_larger_than_the_band_grid_gets_the_moisan_rounds(moisan_ring_gap):
+    # A 128² blurred grey crop (the band grid is 96²): the rounds match its tiles' Moisan ring powers
+    # with a band-grid tile's gap scaled to the crop's size (they were skipped above the band grid).
+    # Measured, 4 draws: mean gap over rings 8-16 1.86 -> 0.17 dB, spectrum distance 1.37 -> 0.34 dB.
+    from torchbtf.metrics import power_spectrum_distance
+    from torchbtf.models import sar
+    from torchbtf.textures import real_texture
+
+    x = real_texture("grass", "blur", 128, dtype=torch.float64)
+    gap, dist = {}, {}
+    for rounds in (False, True):
+        p = sar.SAREstimator(stabilize=True, band_moisan=rounds)(x)
+        ys = torch.cat([sar.SARSynthesizer()(p, (128, 128), generator=torch.Generator().manual_seed(s))
+                        for s in range(4)])
+        gap[rounds] = moisan_ring_gap(ys, x)
+        dist[rounds] = float(power_spectrum_distance(ys.clamp(0, 1), x.expand_as(ys)).mean())
+    assert gap[False] > 1.2 and gap[True] < 0.3 * gap[False], gap
+    assert dist[True] < 0.5 * dist[False], dist

@@ -316,14 +316,15 @@ def test_default_coherent_model_is_as_good_as_the_single_sar_on_real_colour_crop
 
 
 def test_crossover_choice_avoids_variance_in_a_handful_of_frequencies():
-    # brick upsample2: every candidate's density puts some plane's variance in fewer than
-    # BAND_MIN_SPREAD (15) effective frequencies; the choice is then the most spread one (a draw's
-    # std scatters by about 1 / (2 sqrt(n))), not the best ring fit.
+    # coffee blur: every candidate's density puts some plane's variance in fewer than
+    # BAND_MIN_SPREAD (15) effective frequencies (6.7-12.0); the choice is then the most spread one
+    # (a draw's std scatters by about 1 / (2 sqrt(n))), not the best ring fit. (brick upsample2,
+    # the case before the blend compared the tiles' Moisan spectra, now has its best fit most spread.)
     from torchbtf.models.spectral import half_weights
     from torchbtf.multiscale import CROSSOVERS, fit_blend_scaled
     from torchbtf.textures import real_texture
 
-    x = real_texture("brick", "upsample2", 96, dtype=torch.float32)
+    x = real_texture("coffee", "blur", 96, dtype=torch.float32)
     p = MultiscaleModel(levels=3, stabilize=True).fit(x)
 
     def spread(c):
@@ -352,3 +353,25 @@ def test_a_colour_three_level_model_stays_within_4_kb():
     p = MultiscaleModel(levels=3, stabilize=True).fit(x)
     n = state_nbytes(p)
     assert 3900 < n <= 4096, n  # (3900: the crop still takes the largest supports)
+
+
+@pytest.mark.parametrize("name", ["grass", "immunohistochemistry"])
+def test_crossover_choice_compares_the_tiles_moisan_spectra(name, monkeypatch):
+    # The finest level fits its tiles' Moisan spectrum (the band fits' rounds), not the crop's
+    # periodogram: the blend's candidates are compared through the same view
+    # (multiscale.BLEND_MOISAN, spectral.moisan_torus_density), or the crossover that the density
+    # alone prefers wins. Measured on blurred 64² crops, 8 draws: spectrum distance grass 1.45 ->
+    # 1.07 dB, immunohistochemistry 1.25 -> 1.05 (both: crossover 1/16 -> the finest level alone).
+    from torchbtf import multiscale
+    from torchbtf.metrics import power_spectrum_distance
+    from torchbtf.textures import real_texture
+
+    x = real_texture(name, "blur", 64, dtype=torch.float64)
+    dist = {}
+    for on in (False, True):
+        monkeypatch.setattr(multiscale, "BLEND_MOISAN", on)
+        m = MultiscaleModel(levels=3, stabilize=True)
+        p = m.fit(x)
+        ys = torch.cat([m.sample(p, (64, 64), generator=torch.Generator().manual_seed(s)) for s in range(8)])
+        dist[on] = float(power_spectrum_distance(ys.clamp(0, 1), x.expand_as(ys)).mean())
+    assert dist[True] < dist[False] - 0.15, dist

@@ -9,6 +9,7 @@ from torchbtf.models.spectral import (
     fit_colour_band,
     match_plane_power,
     moisan_crop_density,
+    moisan_torus_density,
     optimal_smooth_share,
     periodic_component,
     plane_power,
@@ -151,3 +152,78 @@ def test_moisan_covariance_of_the_torus_view_is_the_tiles():
     assert float((Kc[1:, 1:] / K[1:, 1:] - 1).abs().mean()) > 0.02
     with pytest.raises(ValueError, match="view must be one of"):
         _moisan_covariance(Sf, (H, W), "wrap")
+
+
+@pytest.mark.parametrize("H,W", [(12, 12), (9, 14), (10, 7)])
+def test_moisan_torus_density_is_the_lag_sum_of_the_tiles_covariance(H, W):
+    # The closed form (local in frequency: the border jumps are sums of one row or column of the
+    # tile's DFT) against moisan_crop_density of the tile's covariance repeated 2 x 2 (the general
+    # lag sums of the torus view), for the cross-spectra of a real 3-plane field, odd and even sizes.
+    g = torch.Generator().manual_seed(H * W)
+    C = 3
+    h = torch.zeros(C, C, 2 * H, 2 * W, dtype=F64)
+    h[..., :5, :5] = torch.randn(C, C, 5, 5, generator=g, dtype=F64)
+    F = torch.fft.rfft2(h).permute(2, 3, 0, 1) + 0.3 * torch.eye(C, dtype=F64)
+    Sf = (F @ F.conj().transpose(-1, -2)).permute(2, 3, 0, 1)  # (C, C, 2H, W + 1)
+    want = moisan_crop_density(_moisan_covariance(Sf, (H, W), "torus"), H, W)[..., : W // 2 + 1]
+    got = moisan_torus_density(Sf[..., ::2, ::2], W)
+    scale = float(want.abs().max())
+    torch.testing.assert_close(got, want, rtol=0, atol=1e-12 * scale)
+    # The real part from the real part alone (what the band fits' rings use), and one plane.
+    torch.testing.assert_close(moisan_torus_density(Sf[..., ::2, ::2].real, W), want.real, rtol=0, atol=1e-12 * scale)
+    torch.testing.assert_close(moisan_torus_density(Sf[0, 0, ::2, ::2].real, W), want[0, 0].real, rtol=0,
+                               atol=1e-12 * scale)
+    assert float((got - Sf[..., ::2, ::2]).abs().max()) > 1e-3 * scale  # not the density itself
+    with pytest.raises(ValueError, match="columns"):
+        moisan_torus_density(Sf[..., ::2, :], W)
+
+
+@pytest.mark.parametrize("size", [(256, 256), (128, 128), (96, 128)])
+def test_a_larger_tiles_moisan_gap_is_the_band_grids_scaled(size):
+    # The band fits take a crop larger than the band grid's Moisan gap from a band-grid tile,
+    # scaled by sqrt(hw / HW) (the border terms are 1/H, 1/W times means over the frequencies):
+    # within 0.35 dB of the exact gap, ring by ring, on a blurred density whose gap reaches 22 dB.
+    from torchbtf.models import sar
+
+    def rings_db(H, W):
+        f = torch.sqrt(torch.fft.fftfreq(H, dtype=F64)[:, None] ** 2 + torch.fft.rfftfreq(W, dtype=F64)[None] ** 2)
+        S = torch.exp(-(2 * torch.pi * f * 1.5) ** 2) / (0.001 + f ** 2) + 1e-5
+        ti, tw = sar._ring_index(sar._radial_freq((H, W), "cpu"), W)
+        return sar._ring_means(S[None], ti, tw)[0][0], sar._ring_means(moisan_torus_density(S, W)[None], ti, tw)[0][0]
+
+    H, W = size
+    S, K = rings_db(H, W)
+    s, k = rings_db(min(H, 96), min(W, 96))
+    exact = 10 * torch.log10(K[:16] / S[:16])
+    scaled = 10 * torch.log10(1 + ((k - s) / s)[:16] * (min(H, 96) * min(W, 96) / (H * W)) ** 0.5)
+    assert float(exact.max()) > 15
+    assert float((exact - scaled).abs().max()) < 0.35, (exact - scaled)
+
+
+@pytest.mark.parametrize("size", [(512, 512), (1024, 1024), (512, 600)])
+def test_on_large_grids_only_the_rings_with_few_frequencies_are_matched(size, monkeypatch):
+    # Above MATCH_RING_MAX frequencies a ring keeps the draw's power (scatter below 0.07 dB);
+    # the rings below are matched in their low-frequency blocks, exactly as the full-grid match.
+    from torchbtf.models import spectral
+
+    H, W = size
+    g = torch.Generator().manual_seed(H + W)
+    y = torch.randn(2, 3, H, W // 2 + 1, dtype=torch.complex128, generator=g)
+    want = torch.rand(2, 3, 17, dtype=F64, generator=g) * 1e5 + 1
+    k = spectral._match_blocks(H, W, "cpu")[0]
+    assert 1 <= k < 16
+    a = match_plane_power(y.clone(), want, W)
+    before = spectral._ring_sums(torch.view_as_real(y).square().sum(-1), W)
+    got = spectral._ring_sums(torch.view_as_real(a).square().sum(-1), W)
+    torch.testing.assert_close(got[..., :k], want[..., :k], rtol=1e-12, atol=0)
+    torch.testing.assert_close(got[..., k:], before[..., k:], rtol=1e-12, atol=0)
+    # The same field as the full-grid match told to keep those rings' power.
+    monkeypatch.setattr(spectral, "MATCH_RING_MAX", 10 ** 12)
+    spectral._match_blocks.cache_clear()
+    keep = want.clone()
+    keep[..., k:] = before[..., k:]
+    torch.testing.assert_close(a, match_plane_power(y.clone(), keep, W), rtol=0, atol=1e-12)
+    spectral._match_blocks.cache_clear()
+    monkeypatch.undo()
+    spectral._match_blocks.cache_clear()
+    assert spectral._match_blocks(256, 256, "cpu") is None  # every ring matched up to 256²

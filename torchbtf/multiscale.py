@@ -50,7 +50,7 @@ from .models.base import (
     factor_model,
     params_from_state,
 )
-from .models.spectral import half_weights
+from .models.spectral import half_weights, moisan_torus_density
 from .pyramid import collapse, gaussian_pyramid, laplacian_pyramid, level_sizes
 
 __all__ = ["COARSE_OPTIONS", "CROSSOVERS", "MODES", "MultiscaleModel", "MultiscaleParams", "coherent_filter",
@@ -75,6 +75,13 @@ CROSSOVERS = (0.0, 1 / 32, 1 / 16, 1 / 8, 1 / 4)
 # 1.21 / 1.24 / 2.40 / 1.51, 2.1 s (docs/real_textures.md).
 # Independent SAR pyramids with levels > 1 fit per-component band gains.
 COARSE_OPTIONS = {"band_form": "gains", "support_bytes": 800, "band_moisan": 1}
+# The crossover candidates compared through their tiles' expected Moisan spectrum (what the
+# crop's is compared with; the finest level fits it, the density alone does not show it), not
+# the blended density: benchmarks/real_textures.py ms3 medians native / upsample2 / blur / JPEG
+# 0.51 / 0.65 / 1.13 / 0.54 → 0.51 / 0.63 / 0.87 / 0.76 dB (JPEG: immunohistochemistry 0.59 →
+# 1.45, the criterion sums the planes and does not see its chroma), held out 0.55 / 1.03 /
+# 1.38 / 0.54 → 0.51 / 0.99 / 1.32 / 0.54 (the band grid at 96).
+BLEND_MOISAN = True
 
 
 @dataclasses.dataclass(frozen=True)
@@ -439,6 +446,44 @@ def _ring_setup(x: torch.Tensor, dev):
     return f, by_radius, radial, rings, _db(radial(P, rings)), P
 
 
+def _tile_moisan_gap(dens: list[torch.Tensor], size: tuple[int, int], L: int):
+    """``gap(crossover (), amplitudes (B, C)) -> (B, n)``: per ring of :func:`_ring_setup`, the
+    expected Moisan spectrum of a tile of ``size`` minus the blended density (planes summed, the
+    amplitudes squared applied). Computed on a tile of the grid's even frequencies (halved while
+    both sides stay even and at least 64, and every ring keeps a frequency: 256² → 64²), the gap
+    scaled to ``size`` by ``sqrt(hw / HW)`` (the gap of a tile is ∝ 1 / its side, as the band
+    fits' rounds scale it; spectral.moisan_torus_density). ``dens``: the levels' diagonal
+    densities ``(B, C, H, W // 2 + 1)``.
+    """
+    H, W = size
+    dev = dens[0].device
+    full = _radial_frequency(size, _grid(size, dev))
+    used = [j for j in range(16) if bool(((full > 0.5 * j / 16) & (full <= 0.5 * (j + 1) / 16)).any())]
+    sub = 1
+    while H % (2 * sub) == 0 and W % (2 * sub) == 0 and min(H, W) // (2 * sub) >= 64:
+        sub *= 2
+    while True:
+        hs, ws = H // sub, W // sub
+        grid = _grid((hs, ws), dev)
+        f = _radial_frequency((hs, ws), grid)
+        kept = [((f > 0.5 * j / 16) & (f <= 0.5 * (j + 1) / 16)) for j in used]
+        if sub == 1 or all(bool(m.any()) for m in kept):
+            break
+        sub //= 2
+    masks = torch.stack(kept).to(torch.float64) * half_weights(ws, dev)
+    dsub = [d[..., ::sub, ::sub] for d in dens]
+    scale = math.sqrt(hs * ws / (H * W))
+
+    def gap(c: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        rho = _weights(L, (hs, ws), c.expand(a.shape[0]), grid)
+        a2 = (a * a)[:, :, None, None]
+        S = sum(r * (d * a2).sum(1) for r, d in zip(rho, dsub))  # (B, hs, ws // 2 + 1)
+        D = moisan_torus_density(S, ws) - S
+        return scale * torch.einsum("bhw,nhw->bn", D, masks) / masks.sum((-2, -1))
+
+    return gap
+
+
 def fit_blend_scaled(levels, x: torch.Tensor, candidates=CROSSOVERS, densities: list[torch.Tensor] | None = None,
                      min_spread: float | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Per image: the crossover and the per-plane amplitudes (:func:`plane_scale`) that fit ``x``.
@@ -451,7 +496,9 @@ def fit_blend_scaled(levels, x: torch.Tensor, candidates=CROSSOVERS, densities: 
     ``1 / (2 sqrt(n))``) are taken only where none is spread enough, the most spread one.
     The levels fit their own bands (the single SAR's band factor, the crop's Moisan spectrum as
     its target), so no per-octave gains: measured on ``benchmarks/real_textures.py``, gains on
-    top of them made the medians worse (docs/real_textures.md).
+    top of them made the medians worse (docs/real_textures.md). With :data:`BLEND_MOISAN`
+    (default) a candidate's ring powers are those of its tiles' expected Moisan spectrum
+    (:func:`_tile_moisan_gap`), what the crop's periodic component is compared with.
 
     Shape:
         ``x (B, C, H, W)`` → crossover ``(B,)``, amplitudes ``(B, C)``.
@@ -475,6 +522,7 @@ def fit_blend_scaled(levels, x: torch.Tensor, candidates=CROSSOVERS, densities: 
     L = len(dens)
     pairs = {(k, m): by_radius(dens[k] * dens[m] * (wcol * wcol * dc), False) for k in range(L) for m in range(k, L)}
     var = x.to(torch.float64).to(dev).var((-2, -1), correction=0)  # (B, C)
+    tile = _tile_moisan_gap(dens, (H, W), L) if BLEND_MOISAN else None
     best = torch.full((B,), math.inf, dtype=torch.float64, device=dev)
     best_sp = torch.full((B,), -math.inf, dtype=torch.float64, device=dev)
     choice = torch.zeros(B, dtype=torch.float64, device=dev)
@@ -487,7 +535,10 @@ def fit_blend_scaled(levels, x: torch.Tensor, candidates=CROSSOVERS, densities: 
         a, ok = _amplitudes(var, implied)
         spread = (total ** 2 / square.clamp_min(1e-300)).where(ok, torch.full_like(implied, math.inf)).amin(1)
         model = (sum(r * mn for r, mn in zip(rho, means)) * (a * a)[..., None, None]).sum(1)  # (B, 1, R)
-        err = (_db(radial(model, rings)) - target).pow(2).mean(-1).sqrt()
+        ring_power = radial(model, rings)
+        if tile is not None:  # the expected Moisan spectrum of a tile of x's size (what x's is compared with)
+            ring_power = ring_power + tile(c, a)
+        err = (_db(ring_power) - target).pow(2).mean(-1).sqrt()
         spread_enough = spread >= min_spread
         # Spread enough beats not; then the smaller error (or, among the too concentrated, the more spread).
         better = torch.where(spread_enough, (best_sp < min_spread) | (err < best - 1e-9),

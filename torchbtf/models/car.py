@@ -34,12 +34,16 @@ from .region import StationaryRegion
 from .spectral import (
     DEFAULT_NOISE,
     _radial_filter,
+    _ring_sums,
     check_noise_kind,
+    crop_density,
     fit_colour_band,
     half_weights,
     kl_basis,
     kl_inverse,
+    match_plane_power,
     periodic_component,
+    plane_power,
     white_spectrum,
 )
 
@@ -51,9 +55,12 @@ __all__ = [
     "car_fit",
     "car_recursion",
     "car_spectral_filter",
+    "car_spectral_power",
     "car_synthesis_method",
     "car_synthesize",
     "car_transfer",
+    "car_window_power",
+    "car_window_variance",
     "fit_colour_band",
     "wavefront_slope",
 ]
@@ -69,6 +76,14 @@ DEFAULT_MARGIN = 32
 # on the output torus (car_synthesize, method "auto").
 BURN_IN_TOL = 1e-2
 SYNTHESIS_METHODS = ("auto", "recursion", "spectral")
+# The band factor of a fit drawn by the spectrum (a seamless tile) matches the crop's Moisan
+# spectrum with its tiles' (spectral.moisan_torus_density); the recursion's (crops) fits the
+# periodic planes' periodogram.
+BAND_MOISAN = True
+# The recursion's windows matched to their expected ring powers (noise_kind "phase") up to this
+# many pixels: above, every ring has thousands of frequencies (and the covariance grid would be
+# twice the window's per side).
+WINDOW_MATCH_MAX = 256 * 256
 
 
 # ---------------------------------------------------------------------------- helpers
@@ -788,7 +803,7 @@ class CAREstimator(nn.Module):
 
         radial = None
         if getattr(self, "band_limit", False) and min(h, w) >= 16:
-            radial = _fit_band(x, mean, basis, coef, cov, support)
+            radial = _fit_band(x, mean, basis, coef, cov, support, spec if BAND_MOISAN else None)
         if self.calibrate and radial is None:
             cov = calib(cov, None)
         elif self.calibrate:
@@ -820,20 +835,27 @@ def _model_planes(x: torch.Tensor, basis: torch.Tensor | None) -> torch.Tensor:
 
 
 def _fit_band(x: torch.Tensor, mean: torch.Tensor, basis: torch.Tensor | None, coef: torch.Tensor,
-              cov: torch.Tensor, support: Support) -> torch.Tensor:
+              cov: torch.Tensor, support: Support, moisan: torch.Tensor | None = None) -> torch.Tensor:
     """The CAR's colour band-limit factor (:func:`fit_colour_band`) ``(B, K, C, C)``, on the colour
-    planes (``3d``) or the KL planes (``pca2d``)."""
-    from .sar import BAND_GRID
+    planes (``3d``) or the KL planes (``pca2d``).
+
+    ``moisan (B,)`` bool: the images whose factor is fitted so that the model's *tiles* have the
+    crop's Moisan spectrum (``fit_colour_band(moisan=True, view="torus")``): those drawn by the
+    spectrum (:func:`car_synthesis_method`), whose output is a seamless tile."""
+    from .sar import RADIAL_NODES, band_grid
 
     H, W = x.shape[-2:]
     raw = _model_planes(x, basis)
-    _, inv = _det_inv(car_transfer(coef, support, (min(H, BAND_GRID), min(W, BAND_GRID)), half=True))
-    # Not the crop's Moisan spectrum as the target (spectral.moisan_crop_density), unlike the SAR's
-    # grey and the GMRF's fits: measured on benchmarks/real_textures.py (grey crops, 3 rounds) it
-    # helped blur (median 1.66 → 1.38 dB) but broke the native brick (0.98 → 2.14 dB); on the
-    # colour crops only, medians 0.95 / 1.15 / 1.71 / 0.95 → 0.95 / 1.08 / 1.37 / 0.95 dB (spec⊂
-    # blur 1.76 → 1.64) but held out native 2.61 → 2.77, JPEG 2.22 → 2.27, and twice the fit time.
-    return fit_colour_band(raw, inv @ torch.linalg.cholesky(cov.to(torch.float64)).to(inv.dtype)[:, None, None])
+    _, inv = _det_inv(car_transfer(coef, support, band_grid(H, W), half=True))
+    Fm = inv @ torch.linalg.cholesky(cov.to(torch.float64)).to(inv.dtype)[:, None, None]
+    if moisan is None:
+        return fit_colour_band(raw, Fm)
+    out = raw.new_empty(raw.shape[0], len(RADIAL_NODES), raw.shape[1], raw.shape[1])
+    if bool(moisan.any()):
+        out[moisan] = fit_colour_band(raw[moisan], Fm[moisan], moisan=True, view="torus")
+    if not bool(moisan.all()):  # the recursion's (crops): the periodic planes' periodogram
+        out[~moisan] = fit_colour_band(raw[~moisan], Fm[~moisan])
+    return out
 
 
 # ---------------------------------------------------------------------------- synthesis
@@ -969,14 +991,24 @@ def car_spectral_filter(params: CARParams, size: tuple[int, int]) -> torch.Tenso
     return inv @ L[:, None, None]
 
 
+def car_spectral_power(F: torch.Tensor, W: int) -> torch.Tensor:
+    """Each plane's expected power per ring (:func:`plane_power` ``rings=True``) of a draw through
+    the spectral filter ``F (B, H, W // 2 + 1, C, C)`` (:func:`car_spectral_filter`): ``(B, C, K)``."""
+    return plane_power(F.permute(0, 3, 4, 1, 2), W, rings=True)
+
+
 def _car_spectral(params: CARParams, size: tuple[int, int], generator: torch.Generator | None,
-                  F: torch.Tensor | None = None, noise_kind: str = DEFAULT_NOISE) -> torch.Tensor:
+                  F: torch.Tensor | None = None, noise_kind: str = DEFAULT_NOISE,
+                  power: torch.Tensor | None = None) -> torch.Tensor:
     """The torus CAR ``B Y = e`` on ``size`` by FFT: ``Ŷ_t = B_t^{-1} Σ^{1/2} ε̂_t``, DC dropped (the mean's).
 
     Its covariance is the model's spectral density sampled on the output grid, exactly (what
     :func:`calibrate_noise_cov` with ``window=None`` calibrates). ``F``: its
-    :func:`car_spectral_filter` if already built (a synthesizer's cache). Shape: ``(B, C, H, W)``
-    (KL planes for ``pca2d``), in ``params.dtype``.
+    :func:`car_spectral_filter` if already built (a synthesizer's cache), ``power`` its
+    :func:`car_spectral_power`. Random-phase draws of several planes are matched to that power
+    per plane and ring (:func:`match_plane_power`, as the SAR's): the colour coupling's cross
+    terms otherwise leave a plane's draw a few % off (blurred coffee: 4-draw std 0.90×).
+    Shape: ``(B, C, H, W)`` (KL planes for ``pca2d``), in ``params.dtype``.
     """
     H, W = size
     B, C = params.mean.shape
@@ -989,13 +1021,44 @@ def _car_spectral(params: CARParams, size: tuple[int, int], generator: torch.Gen
         eps = torch.randn(B, C, H, W, generator=generator, dtype=dt, device=dev)
         E = torch.fft.rfft2(eps.to(torch.float64))
     Y = torch.einsum("bhwij,bjhw->bihw", F, E)
+    if noise_kind == "phase" and C > 1 and params.basis is None:
+        match_plane_power(Y, (car_spectral_power(F, W) if power is None else power) * (H * W), W)
     Y[..., 0, 0] = 0
     return torch.fft.irfft2(Y, s=(H, W)).to(dt)
 
 
+def car_window_variance(params: CARParams, size) -> torch.Tensor:
+    """The expected sample variance of each (KL) plane of an ``H × W`` window of the recursion's
+    stationary field around its own mean, band factor included (:func:`calibrate_noise_cov`'s
+    ``window``: what :class:`CAREstimator` calibrates at the fit's size), float64 ``(B, C)``."""
+    H, W = check_size(size)
+    grid = (max(H, min(4 * H, 256)), max(W, min(4 * W, 256)))
+    ones = torch.ones(params.mean.shape, dtype=torch.float64, device=params.device)
+    radial = None if params.radial is None else params.radial.to(torch.float64)
+    err = calibrate_noise_cov(params.coef.to(torch.float64), params.noise_cov.to(torch.float64), params.support,
+                              grid, ones, iters=0, window=(H, W), radial=radial)[1]
+    return 1 + err
+
+
+def car_window_power(params: CARParams, size) -> torch.Tensor:
+    """Each (KL) plane's expected power per ring (``|Ẑ|²`` of the unnormalised DFT, the rings of
+    :func:`plane_power`) of an ``H × W`` window of the recursion's stationary field, its mean
+    removed: the density, band factor included, convolved with the window's Fejér kernels
+    (:func:`crop_density`, from the covariance on a grid of at least twice the window's).
+    Float64 ``(B, C, K)``; its sum is ``H W`` times :func:`car_window_variance` (to the grids'
+    difference)."""
+    H, W = check_size(size)
+    grid = (max(2 * H, min(4 * H, 256)), max(2 * W, min(4 * W, 256)))
+    F = car_spectral_filter(params, grid)  # (B, G1, G2 // 2 + 1, C, C)
+    S = torch.view_as_real(F).square().sum((-2, -1)).permute(0, 3, 1, 2)  # (B, C, G1, G2 // 2 + 1)
+    K = crop_density(torch.fft.irfft2(S, s=grid), H, W)[..., : W // 2 + 1]
+    return _ring_sums(K, W) * (H * W)
+
+
 def car_synthesize(params: CARParams, size, generator: torch.Generator | None = None,
                    margin: int = DEFAULT_MARGIN, tol: float = DEFAULT_TOL / 10, guard: float = 1e3,
-                   method: str = "auto", spectral_filter=None, noise_kind: str = DEFAULT_NOISE) -> torch.Tensor:
+                   method: str = "auto", spectral_filter=None, noise_kind: str = DEFAULT_NOISE,
+                   window_power=None) -> torch.Tensor:
     """Draw one CAR field per batch entry (functional core).
 
     ``method="recursion"``: the causal recursion runs on ``(H + margin) × (W + 2·margin)`` from
@@ -1006,10 +1069,14 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
     recursion where its start-up transient dies out within the margin, the spectrum otherwise
     (:func:`car_synthesis_method`; :class:`CAREstimator` calibrates each fit's variance for the
     method ``"auto"`` will use). ``spectral_filter``: a callable returning the spectral draw's
-    :func:`car_spectral_filter` at ``size`` (a synthesizer's cache), used where a batch is drawn
+    :func:`car_spectral_filter` at ``size`` and its :func:`car_spectral_power` (a synthesizer's cache), used where a batch is drawn
     spectrally as a whole. ``noise_kind``: the spectral draw's white noise, ``"phase"`` (default,
-    random-phase noise: the draw has the model's spectrum on the torus exactly) or
-    ``"gaussian"``; the recursion always draws Gaussian noise (its input is in the pixel domain).
+    random-phase noise: the draw has the model's spectrum on the torus exactly, each colour plane
+    matched to its ring powers) or ``"gaussian"``; the recursion always draws Gaussian noise (its
+    input is in the pixel domain), and with ``"phase"`` each plane of its window is matched to
+    the window's expected ring powers (:func:`car_window_power`; ``window_power``: a callable
+    returning them, a synthesizer's cache; windows up to :data:`WINDOW_MATCH_MAX` pixels), so
+    every draw has the window's expected variance.
 
     Shape:
         returns ``(B, C, H, W)`` in ``params.dtype``.
@@ -1038,7 +1105,8 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
     spectral = torch.full((B,), method == "spectral", dtype=torch.bool, device=dev) if method != "auto" \
         else car_synthesis_method(params.coef, params.support, margin, rad).to(dev)
     if bool(spectral.all()):
-        z = _car_spectral(params, (H, W), generator, None if spectral_filter is None else spectral_filter(), noise_kind)
+        F, P = (None, None) if spectral_filter is None else spectral_filter()
+        z = _car_spectral(params, (H, W), generator, F, noise_kind, P)
     else:
         # With a band-limit factor the recursion also runs a bottom margin: the factor is applied by
         # FFT on the whole rectangle, whose wrap-around then stays in the discarded margins.
@@ -1057,6 +1125,14 @@ def car_synthesize(params: CARParams, size, generator: torch.Generator | None = 
         # random offset, which the band factor's lowest ring amplifies, is not texture.
         z = z[:, :, margin:margin + H, margin:margin + W]
         z = z - z.mean((-2, -1), keepdim=True)
+        if noise_kind == "phase" and H * W <= WINDOW_MATCH_MAX:
+            # Each plane of the window at its expected ring powers (the pixel-domain noise's draw
+            # leaves its variance 10-15 % off per draw on a shaded 64² colour crop): as the
+            # spectral draws' match, per ring, so a lucky lowest ring moves no other.
+            P = car_window_power(params, (H, W)) if window_power is None else window_power()
+            Z = torch.fft.rfft2(z.to(torch.float64))
+            match_plane_power(Z, P.to(Z.device), W)
+            z = torch.fft.irfft2(Z, s=(H, W)).to(dt)
         if bool(spectral.any()):  # a mixed batch: the near-unit-root entries from their spectrum
             z = torch.where(spectral[:, None, None, None],
                             _car_spectral(params, (H, W), generator, noise_kind=noise_kind), z)
@@ -1105,11 +1181,21 @@ class CARSynthesizer(nn.Module):
         self.cache_size = int(cache_size)
         self._cache = FilterCache()  # the spectral draws' filters
 
-    def _spectral_filter(self, params: CARParams, size) -> torch.Tensor:
+    def _spectral_filter(self, params: CARParams, size) -> tuple[torch.Tensor, torch.Tensor]:
         key = tuple(None if t is None else t.detach().cpu().numpy().tobytes()
                     for t in (params.coef, params.noise_cov, params.radial)) + (
             params.support, tuple(size), params.dtype, str(params.device))
-        return self._cache.fetch(key, lambda: car_spectral_filter(params, tuple(size)), self.cache_size)
+        def build():
+            F = car_spectral_filter(params, tuple(size))
+            return F, car_spectral_power(F, size[1])
+
+        return self._cache.fetch(key, build, self.cache_size)
+
+    def _window_power(self, params: CARParams, size) -> torch.Tensor:
+        key = ("window",) + tuple(None if t is None else t.detach().cpu().numpy().tobytes()
+                                  for t in (params.coef, params.noise_cov, params.radial, params.mean)) + (
+            params.support, tuple(size), params.dtype, str(params.device))
+        return self._cache.fetch(key, lambda: car_window_power(params, tuple(size)), self.cache_size)
 
     def clear_cache(self) -> None:
         self._cache.clear()
@@ -1119,7 +1205,8 @@ class CARSynthesizer(nn.Module):
             raise TypeError(f"expected CARParams, got {type(params).__name__}")
         size = check_size(size)
         return car_synthesize(params, size, generator, self.margin, self.tol, self.guard, self.method,
-                              spectral_filter=lambda: self._spectral_filter(params, size), noise_kind=self.noise_kind)
+                              spectral_filter=lambda: self._spectral_filter(params, size), noise_kind=self.noise_kind,
+                              window_power=lambda: self._window_power(params, size))
 
     def extra_repr(self) -> str:
         return f"margin={self.margin}, tol={self.tol:g}, method={self.method!r}, noise_kind={self.noise_kind!r}"

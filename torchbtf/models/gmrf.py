@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from ..support import Support, in_half, select_support
+from . import spectral as _spectral
 from .base import (
     FactorParams,
     UnstableModelError,
@@ -488,10 +489,10 @@ class GMRFEstimator(nn.Module):
 
 def _fit_band(raw: torch.Tensor, coef: torch.Tensor, sigma2: torch.Tensor, support: Support) -> torch.Tensor:
     """The colour band-limit factor ``(B, K, C, C)`` of the KL planes ``raw`` (``GMRFEstimator(band_limit)``)."""
-    from .sar import BAND_GRID
+    from .sar import band_grid
 
     H, W = raw.shape[-2:]
-    bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
+    bgrid = band_grid(H, W)
 
     def filt(size):
         den = gmrf_denominator(coef, support, size)
@@ -502,8 +503,11 @@ def _fit_band(raw: torch.Tensor, coef: torch.Tensor, sigma2: torch.Tensor, suppo
     # too, measured on benchmarks/real_textures.py: median spec 0.80 / 1.05 / 1.24 / 0.81 ->
     # 0.81 / 0.99 / 1.12 / 0.81 dB, spec⊂ blur 0.99 -> 0.62; held out 2.69 / 2.48 / 2.38 / 2.41 ->
     # 2.84 / 2.41 / 2.33 / 2.43 (the colour crops: 8 of 16 better, 7 worse); fit at 96² 33 -> 84 ms.
-    fine = filt((2 * H, 2 * W)).to(torch.complex128) if bgrid == (H, W) and (raw.shape[1] == 1 or COLOUR_MOISAN) else None
-    return fit_colour_band(raw, filt(bgrid).to(torch.complex128), fine=fine)
+    # (crops larger than the band grid: the torus view only, fit_colour_band)
+    moisan = (bgrid == (H, W) or _spectral.MOISAN_VIEW == "torus") and (raw.shape[1] == 1 or COLOUR_MOISAN)
+    # (the doubled grid's filter for the crop view only; the torus view's is the band grid's)
+    fine = filt((2 * H, 2 * W)).to(torch.complex128) if moisan and _spectral.MOISAN_VIEW == "crop" else None
+    return fit_colour_band(raw, filt(bgrid).to(torch.complex128), fine=fine, moisan=moisan)
 
 
 def _colour_scale(radial: torch.Tensor, coef: torch.Tensor, sigma2: torch.Tensor, support: Support, basis: torch.Tensor,

@@ -35,6 +35,7 @@ import torch
 from torch import nn
 
 from ..support import Support, select_support
+from . import spectral as _spectral
 from .base import (
     ConvergenceWarning,
     FactorParams,
@@ -50,14 +51,14 @@ from .spectral import (
     MOISAN_ROUNDS,
     _half_spectrum_noise,
     _lift_lowest_ring,
-    _moisan_covariance,
+    _moisan_gap_db,
+    _moisan_view,
     check_noise_kind,
     fit_colour_band,
     kl_basis,
     kl_forward,
     kl_inverse,
     match_plane_power,
-    moisan_crop_density,
     optimal_smooth_share,
     periodic_component,
     plane_power,
@@ -101,6 +102,22 @@ RADIAL_NODES = tuple((k + 0.5) / (2 * RADIAL_RINGS) for k in range(RADIAL_RINGS 
 RADIAL_MAX_DB = 40.0
 BAND_ROUNDS = 2
 BAND_GRID = 96
+# Crops of at most this many pixels are band-fitted on their own lattice (larger: at most
+# BAND_GRID per side, the 256² fit's time). Measured on benchmarks/real_textures_heldout.py (crops
+# of 80-128 px, SAR spec medians native / upsample2 / blur / JPEG): at most 96 per side 0.50 /
+# 1.00 / 1.00 / 0.49 dB, their own lattice 0.37 / 0.88 / 0.99 / 0.36 (one with the aspect kept
+# within 96² pixels: 0.59 / 1.02 / 1.00 / 0.62: the resolution, not the aspect); a 128² band grid
+# at 256² costs 5-7 ms of a 46-52 ms fit.
+BAND_AREA = 128 * 128
+
+
+def band_grid(H: int, W: int) -> tuple[int, int]:
+    """The band fits' grid for an ``H × W`` crop: its own lattice up to :data:`BAND_AREA` pixels,
+    else at most :data:`BAND_GRID` per side (the SAR's, CAR's and GMRF's band fits and the Moisan
+    rounds; the rounds scale a band-grid tile's gap to the crop's size)."""
+    if H * W <= BAND_AREA:
+        return (H, W)
+    return (min(H, BAND_GRID), min(W, BAND_GRID))
 # Share of the crop's smooth-part variance (Moisan) put into the lowest ring of the band fit; the
 # rest the calibration spreads over every ring. None: per image, the share of least ring-dB cost
 # (spectral.optimal_smooth_share). A fixed 0.5 (the earlier default, with a step-down to 0.25 / 0
@@ -114,13 +131,14 @@ BAND_SMOOTH_SHARE: float | None = None
 # multiscale crossover avoids such candidates (multiscale.fit_blend_scaled).
 BAND_MIN_SPREAD = 15.0
 BAND_FORMS = ("matrix", "gains")
-# The crop's Moisan spectrum as the colour matrix factor's target (fit_colour_band's ``fine``):
-# off. Measured on benchmarks/real_textures.py (4 colour crops, 3 rounds): the distance of a
-# central crop of a 4x larger synthesis (the like-for-like comparison) fell on blur
-# (immunohistochemistry 2.45 → 0.73 dB, chelsea 3.12 → 2.18), but the torus synthesis'
-# median rose on native (0.87 → 0.98: immunohistochemistry 0.71 → 0.93, worse on both
-# measures) and JPEG (0.85 → 0.99). The per-component gains (grey crops) use it (MOISAN_ROUNDS).
-COLOUR_MOISAN = False
+# The crop's Moisan spectrum as the colour matrix factor's target (fit_colour_band's
+# ``moisan``): on since the rounds fit the tiles (spectral.MOISAN_VIEW "torus", in closed form:
+# spectral.moisan_torus_density). Measured on benchmarks/real_textures.py, SAR medians native /
+# upsample2 / blur / JPEG 0.53 / 0.74 / 1.06 / 0.49 → 0.52 / 0.64 / 0.87 / 0.49 dB (held out
+# 0.51 / 1.07 / 1.28 / 0.54 → 0.51 / 1.04 / 1.27 / 0.54); the 96² colour fit 26 → 63 ms before
+# the closed form, 150 ms with the lag sums. (With the crop view, earlier: native 0.87 → 0.98,
+# JPEG 0.85 → 0.99, so it was off.) The per-component gains (grey crops) use it (MOISAN_ROUNDS).
+COLOUR_MOISAN = True
 # With stabilize, a fit whose density (σ² / |Λ|², before the band factor) is concentrated in far
 # fewer frequencies than the periodic planes' periodogram (_spread, scaled to the image's size:
 # below SPREAD_FRACTION of it) is shrunk until it is not. A shrink that stops at the region's
@@ -1993,7 +2011,7 @@ class SAREstimator(nn.Module):
         band = self.band_limit and min(z.shape[-2:]) >= 16
         # Colour planes coupled by the filter: a C × C matrix per ring (the planes' coherence too).
         colour = band and z.shape[1] > 1 and not _is_diagonal(support) and self.band_form == "matrix"
-        bgrid = (min(grid[0], BAND_GRID), min(grid[1], BAND_GRID))  # ring powers: a coarse grid does
+        bgrid = band_grid(*z.shape[-2:])  # the band fits' grid (ring powers: the crop's own up to 128²)
         inv_band = None  # Λ^{-1} on bgrid, where already computed for these coefficients
         if self.stabilize:
             bad = ~inside
@@ -2107,7 +2125,7 @@ class SAREstimator(nn.Module):
                 sigma2 = s2
                 g = fit_radial_gain(band_model(sigma2), bgrid, target=tg, start=g.reshape(B * C, -1)
                                     ).reshape(B, C, -1)
-            if self.band_moisan and bgrid == tuple(z.shape[-2:]):
+            if self.band_moisan and (bgrid == tuple(z.shape[-2:]) or _spectral.MOISAN_VIEW == "torus"):
                 g = moisan_rounds(coef, sigma2, g, band_model, tg, rot is None)
             return g, _inverse_power(coef, support, grid, radial=g, radial_basis=rbasis,
                                      rotated=rot if grid == bgrid else None)
@@ -2116,21 +2134,27 @@ class SAREstimator(nn.Module):
             # The crop's ring powers are those of its Moisan periodic component: the model's
             # crops should have them, not the model's density (spectral.moisan_crop_density).
             # Each round moves the target by the gap between the two and refits the gains.
-            H2, W2 = 2 * bgrid[0], 2 * bgrid[1]
+            # The tile's own frequencies (the torus view), or the doubled grid (the crop view's covariance).
+            gsize = bgrid if _spectral.MOISAN_VIEW == "torus" else (2 * bgrid[0], 2 * bgrid[1])
             if diag:
-                lam = sar_transfer(coef, support, (H2, W2))
+                lam = sar_transfer(coef, support, gsize)
                 a2f = _abs2(torch.diag_embed(1 / torch.diagonal(lam, dim1=1, dim2=2)).permute(0, 3, 4, 1, 2))
             else:
-                a2f = _abs2(_rotated_inverse(coef, support, (H2, W2), basis=rbasis)[0])
-            base = (a2f * sigma2.to(torch.float64)[:, None, :, None, None]).sum(2).reshape(B * C, H2, -1)
-            ff = _radial_freq((H2, W2), coef.device)
+                a2f = _abs2(_rotated_inverse(coef, support, gsize, basis=rbasis)[0])
+            base = (a2f * sigma2.to(torch.float64)[:, None, :, None, None]).sum(2).reshape(B * C, gsize[0], -1)
+            ff = _radial_freq(gsize, coef.device)
             ti, tw = _ring_index(_radial_freq(bgrid, coef.device), bgrid[1])
             t0, wt = tg
+            # A crop larger than the band grid: a band-grid tile's gap scaled to its size (fit_colour_band).
+            gap_scale = math.sqrt(bgrid[0] * bgrid[1] / (z.shape[-2] * z.shape[-1]))
+            first = True
             for _ in range(self.band_moisan):
-                Sf = base * radial_gain(g.reshape(B * C, -1), ff)
-                cov = _moisan_covariance(Sf, bgrid)[:, None, None]
-                Kc = moisan_crop_density(cov, *bgrid)[:, 0, 0, :, : bgrid[1] // 2 + 1].real
-                Kk, Sk = _ring_means(Kc, ti, tw)[0], _ring_means(Sf[:, ::2, ::2], ti, tw)[0]
+                Sf, Kc = _moisan_view((base * radial_gain(g.reshape(B * C, -1), ff))[:, None, None], bgrid)
+                (Kk, rw), Sk = _ring_means(Kc[:, 0, 0].real, ti, tw), _ring_means(Sf[:, 0, 0], ti, tw)[0]
+                Kk = Sk + gap_scale * (Kk - Sk)
+                if first and bool((_moisan_gap_db(Kk, Sk, rw > 0) < _spectral.MOISAN_MIN_GAP_DB).all()):
+                    break  # nothing to correct (spectral.MOISAN_MIN_GAP_DB)
+                first = False
                 add = Sk + t0 - Kk
                 t = torch.where(add > 0.1 * t0, add, t0 * Sk / Kk.clamp_min(1e-300))
                 g = fit_radial_gain(band_model(sigma2), bgrid, target=(t, wt), start=g.reshape(B * C, -1)
@@ -2141,11 +2165,11 @@ class SAREstimator(nn.Module):
             # Ring cross-spectra of M Λ^{-1} Σ^{1/2} matched to the periodic planes' (spectral.fit_colour_band).
             inv = _rotated_inverse(coef, support, bgrid)[0] if inv_band is None else inv_band
             sq = sigma2.to(torch.float64).sqrt()[:, None, :, None, None]
-            fine = None
-            if COLOUR_MOISAN and bgrid == tuple(z.shape[-2:]):  # (spectral.moisan_crop_density)
+            fine = None  # the crop view's filter on the doubled grid (the torus view's is the band grid's)
+            if COLOUR_MOISAN and _spectral.MOISAN_VIEW == "crop" and bgrid == tuple(z.shape[-2:]):
                 fine = (_rotated_inverse(coef, support, (2 * bgrid[0], 2 * bgrid[1]))[0] * sq).permute(0, 3, 4, 1, 2)
             shares: list = []
-            radial = fit_colour_band(z_raw, (inv * sq).permute(0, 3, 4, 1, 2), periodic=z, fine=fine, spectrum=zf,
+            radial = fit_colour_band(z_raw, (inv * sq).permute(0, 3, 4, 1, 2), periodic=z, fine=fine, moisan=COLOUR_MOISAN, spectrum=zf,
                                      smooth_share=self.band_smooth_share, shares=shares)
             power = _inverse_power(coef, support, grid, radial=radial, rotated=inv if grid == bgrid else None)
             info["band_smooth_share"] = shares[0].tolist()

@@ -16,6 +16,7 @@ import torch
 __all__ = [
     "NOISE_KINDS",
     "check_noise_kind",
+    "crop_density",
     "fit_colour_band",
     "half_weights",
     "kl_basis",
@@ -23,6 +24,7 @@ __all__ = [
     "kl_inverse",
     "match_plane_power",
     "moisan_crop_density",
+    "moisan_torus_density",
     "optimal_smooth_share",
     "periodic_component",
     "periodic_spectrum",
@@ -133,6 +135,36 @@ def _smooth_kernels(h: int, w: int, dtype: torch.dtype, device: str, half: bool
     return (1 - torch.exp(1j * q))[:, None] * inv, (1 - torch.exp(1j * r))[None, :] * inv
 
 
+def _lags(c: torch.Tensor, H: int, W: int) -> tuple[torch.Tensor, ...]:
+    """The lags ``−(H−1)..H−1``, ``−(W−1)..W−1`` of an ``H × W`` crop and their pixel pairs, after
+    checking that the covariance grid of ``c (..., G1, G2)`` holds them."""
+    G1, G2 = c.shape[-2:]
+    if G1 < 2 * H - 1 or G2 < 2 * W - 1:
+        raise ValueError(f"a {H}x{W} crop needs covariance lags up to ({H - 1}, {W - 1}): a grid of at least "
+                         f"({2 * H - 1}, {2 * W - 1}), got ({G1}, {G2})")
+    dn, dx = torch.arange(1 - H, H, device=c.device), torch.arange(1 - W, W, device=c.device)
+    return dn, dx, (H - dn.abs()).to(c.dtype), (W - dx.abs()).to(c.dtype)
+
+
+def _crop_uu(c: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """``E[û û*]`` of an ``H × W`` crop of the stationary field with covariance ``c (..., G1, G2)``
+    (lag ``Δ`` at index ``Δ mod G``, ``G ≥ 2H − 1, 2W − 1``): the lags weighted by their pixel
+    pairs, folded onto the crop's grid, one FFT. Complex ``(..., H, W)``."""
+    G1, G2 = c.shape[-2:]
+    dn, dx, tn, tx = _lags(c, H, W)
+    v = c[..., dn % G1, :][..., dx % G2] * tn[:, None] * tx
+    v = v.new_zeros(*v.shape[:-2], H, v.shape[-1]).index_add_(v.dim() - 2, dn % H, v)
+    v = v.new_zeros(*v.shape[:-1], W).index_add_(v.dim() - 1, dx % W, v)
+    return torch.fft.fft2(v)
+
+
+def crop_density(c: torch.Tensor, H: int, W: int) -> torch.Tensor:
+    """Expected periodogram ``E[|û|²] / (HW)`` of an ``H × W`` crop of a stationary field (its
+    density convolved with the crop's Fejér kernels), from its covariance ``c (..., G1, G2)`` as
+    :func:`moisan_crop_density` takes it. Real ``(..., H, W)`` for auto-covariances."""
+    return _crop_uu(c, H, W).real / (H * W)
+
+
 def moisan_crop_density(c: torch.Tensor, H: int, W: int) -> torch.Tensor:
     """Expected cross-periodogram of the Moisan periodic components of an ``H × W`` crop.
 
@@ -157,13 +189,9 @@ def moisan_crop_density(c: torch.Tensor, H: int, W: int) -> torch.Tensor:
         grid) → complex ``(..., C, C, H, W)`` on the crop's full DFT grid.
     """
     G1, G2 = c.shape[-2:]
-    if G1 < 2 * H - 1 or G2 < 2 * W - 1:
-        raise ValueError(f"a {H}x{W} crop needs covariance lags up to ({H - 1}, {W - 1}): a grid of at least "
-                         f"({2 * H - 1}, {2 * W - 1}), got ({G1}, {G2})")
     dt, dev = c.dtype, c.device
-    dn, dx = torch.arange(1 - H, H, device=dev), torch.arange(1 - W, W, device=dev)
+    dn, dx, tn, tx = _lags(c, H, W)  # (tn, tx: pixel pairs at each lag)
     n, x = torch.arange(H, device=dev), torch.arange(W, device=dev)
-    tn, tx = (H - dn.abs()).to(dt), (W - dx.abs()).to(dt)  # pixel pairs at each lag
 
     def fold(v: torch.Tensor, m: int, dim: int) -> torch.Tensor:  # lags −(m−1)..(m−1) summed mod m
         v = v.movedim(dim, -1)
@@ -173,7 +201,7 @@ def moisan_crop_density(c: torch.Tensor, H: int, W: int) -> torch.Tensor:
     def at(rows, cols):  # c at lag rows (·) × cols (·)
         return c[..., rows % G1, :][..., cols % G2]
 
-    UU = torch.fft.fft2(fold(fold(at(dn, dx) * tn[:, None] * tx, H, -2), W, -1))
+    UU = _crop_uu(c, H, W)
     RR = torch.fft.fft(fold((2 * at(dn[H - 1:H], dx) - at(dn[-1:], dx) - at(dn[:1], dx))[..., 0, :] * tx, W, -1))
     CC = torch.fft.fft(fold((2 * at(dn, dx[W - 1:W]) - at(dn, dx[-1:]) - at(dn, dx[:1]))[..., 0] * tn, H, -1))
     G = (at(H - 1 - n, x - W + 1) - at(H - 1 - n, x) - at(-n, x - W + 1) + at(-n, x))  # E[row jump(x) col jump(n)]
@@ -187,6 +215,52 @@ def moisan_crop_density(c: torch.Tensor, H: int, W: int) -> torch.Tensor:
           + p1 * p2.conj() * RC + p2 * p1.conj() * tr(RC).conj())
     US = p1.conj() * UR + p2.conj() * UC  # E[û_i ŝ_j*]
     return (UU - US - tr(US).conj() + SS) / (H * W)
+
+
+def moisan_torus_density(S: torch.Tensor, W: int) -> torch.Tensor:
+    """Expected cross-periodogram of the Moisan periodic component of a torus tile, in closed form.
+
+    For a stationary field on the ``H × W`` torus (a seamless tile) with cross-spectral density
+    ``S(k)`` at the tile's own frequencies, ``E[û(k) û(k')*] = HW S(k) δ``, the border jumps are
+    sums of one column (row jumps) or one row (column jumps) of ``û``:
+    ``R̂(r) = −(1/H) Σ_q ᾱ_q û(q, r)``, ``Ĉ(q) = −(1/W) Σ_r β̄_r û(q, r)``. So the smooth part's
+    covariances with ``û`` and with itself are local, and with ``a = |α|² = 2 − 2cos θ``,
+    ``c = |β|² = 2 − 2cos φ``, ``b = −1 / (a + c)`` (0 at DC)::
+
+        K(q, r) = S(q, r) (1 + 2b (a/H + c/W) + 2b² a c / HW)
+                  + b² (a RR(r) + c CC(q)) / HW,
+        RR(r) = (W/H) Σ_q a_q S(q, r),   CC(q) = (H/W) Σ_r c_r S(q, r)
+
+    ``O(HW)``: the same as :func:`moisan_crop_density` of the tile's covariance repeated
+    2 × 2 (:func:`_moisan_covariance`'s ``"torus"`` view; tested), without the doubled grid's
+    FFTs and lag gathers.
+
+    Shape:
+        ``S (..., H, W // 2 + 1)`` on the tile's rfft half grid (the density of a real field:
+        ``S(−k) = conj S(k)`` element-wise) → ``K`` of the same shape and dtype.
+    """
+    H, Wr = S.shape[-2:]
+    if Wr != W // 2 + 1:
+        raise ValueError(f"S has {Wr} columns, the rfft half grid of width {W} has {W // 2 + 1}")
+    rdt = S.real.dtype if S.is_complex() else S.dtype
+    dev = S.device
+    a = (2 - 2 * torch.cos(2 * math.pi * torch.arange(H, dtype=rdt, device=dev) / H))[:, None]
+    c = (2 - 2 * torch.cos(2 * math.pi * torch.arange(Wr, dtype=rdt, device=dev) / W))[None, :]
+    d = a + c
+    d[0, 0] = 1.0
+    b = -1 / d
+    b[0, 0] = 0.0
+    N = H * W
+    RR = (W / H) * (a * S).sum(-2, keepdim=True)
+    # Σ over the full row: the interior columns r and −r (S(q, −r) = conj S(−q, r)), the
+    # self-conjugate ones (0, where c = 0, and W/2 for even W) once.
+    last = (W - 1) // 2
+    A = (c[:, 1:last + 1] * S[..., 1:last + 1]).sum(-1)
+    A = A + A[..., _neg_rows(H, dev)].conj() if S.is_complex() else A + A[..., _neg_rows(H, dev)]
+    if W % 2 == 0:
+        A = A + 4 * S[..., -1]
+    CC = (H / W) * A[..., None]
+    return S * (1 + 2 * b * (a / H + c / W) + 2 * b * b * a * c / N) + b * b * (a * RR + c * CC) / N
 
 
 def half_weights(W: int, device) -> torch.Tensor:
@@ -231,6 +305,43 @@ def _radial_filter(radial: torch.Tensor | None, size, half: bool = False) -> tor
 # rounds (the grey crops) 0.87 / 1.11 / 1.81 / 0.85 → 0.87 / 0.96 / 1.38 / 0.85; 3 rounds
 # gain most of it (6: within 0.05 dB).
 MOISAN_ROUNDS = 3
+ROUND_ITERS = 8
+# The rounds are skipped for an image whose model tiles' expected Moisan ring powers (the plane
+# traces) are all within this of the density's: measured, native and JPEG crops 0.02-0.1 dB
+# (96² and 256²), blurred and upsampled ones 0.6-5 dB.
+MOISAN_MIN_GAP_DB = 0.25
+
+
+def _moisan_gap_db(K: torch.Tensor, S: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """The largest ``|10 log10(K / S)|`` over the valid rings, per image: ``(B, K) → (B,)``."""
+    g = (10 * torch.log10(K.clamp_min(1e-300) / S.clamp_min(1e-300))).abs()
+    return torch.where(valid & torch.isfinite(g), g, torch.zeros_like(g)).amax(-1)
+
+
+def _tile_gap(Rt: torch.Tensor, Ff: torch.Tensor, bgrid: tuple[int, int], size: tuple[int, int]
+              ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Ring means of the traces of a tile's expected Moisan spectrum and of the model's density
+    ``M(|f|) F Fᴴ Mᵀ``, ``(B, K)`` each, and the rings with frequencies ``(K,)``: the quick test
+    of whether the Moisan rounds have anything to correct. On the band grid's even frequencies
+    (a tile of half its size) where its sides are even and at least 64, the gap scaled to the
+    crop's ``size`` as the rounds scale it. ``Rt (B, K, C, C)``, ``Ff (B, h, w // 2 + 1, C, C)``.
+    """
+    h, w = bgrid
+    sub = 2 if h % 2 == 0 and w % 2 == 0 and min(h, w) >= 64 else 1
+    hs, ws = h // sub, w // sub
+    G = _radial_filter(Rt, (hs, ws), half=True).to(Ff.dtype) @ Ff[:, ::sub, ::sub]
+    t = torch.view_as_real(G).square().sum((-3, -2, -1)) if G.is_complex() else G.square().sum((-2, -1))
+    Kt = moisan_torus_density(t, ws)
+    idx, wt = _ring_layout(hs, ws, str(t.device))[:2]
+    ri = idx.clamp_min(0)
+    n = Rt.shape[1]
+    tw = torch.zeros(n, dtype=torch.float64, device=t.device).index_add_(0, ri, wt)
+
+    def rings(v):
+        return v.new_zeros(v.shape[0], n).index_add_(1, ri, v.reshape(v.shape[0], -1) * wt) / tw.clamp_min(1e-300)
+
+    Sk, Kk = rings(t), rings(Kt)
+    return Sk + math.sqrt(hs * ws / (size[0] * size[1])) * (Kk - Sk), Sk, tw > 0
 # Whose Moisan spectrum the rounds match to the crop's: "torus" (default), a synthesized tile of
 # the crop's size (seamless: its periodic component still loses a smooth part driven by its wrap
 # differences, which lifts a blurred tile's highest rings by 2-3 dB); "crop", a crop of the
@@ -258,6 +369,26 @@ def _moisan_covariance(Sf: torch.Tensor, size: tuple[int, int], view: str | None
         return torch.fft.irfft2(Sf, s=(2 * H, 2 * W))
     rep = (1,) * (Sf.dim() - 2) + (2, 2)
     return torch.fft.irfft2(Sf[..., ::2, ::2], s=(H, W)).repeat(*rep)
+
+
+def _moisan_view(Sf: torch.Tensor, size: tuple[int, int], view: str | None = None
+                 ) -> tuple[torch.Tensor, torch.Tensor]:
+    """The model's density and its view's expected Moisan spectrum, on the crop's rfft half grid.
+
+    ``view`` (default :data:`MOISAN_VIEW`): ``"torus"``, ``Sf (..., H, W // 2 + 1)`` the density
+    at a tile's own frequencies (:func:`moisan_torus_density`); ``"crop"``, ``Sf (..., 2H, W + 1)``
+    on the doubled grid's half grid, whose covariance :func:`moisan_crop_density` takes.
+    Returns ``(S, K)``, both ``(..., H, W // 2 + 1)``. Shape: ``Sf (..., C, C, ·, ·)`` (the
+    cross-spectra; ``C = 1`` for one plane).
+    """
+    view = MOISAN_VIEW if view is None else view
+    if view not in MOISAN_VIEWS:
+        raise ValueError(f"view must be one of {MOISAN_VIEWS}, got {view!r}")
+    H, W = size
+    if view == "torus":
+        return Sf, moisan_torus_density(Sf, W)
+    K = moisan_crop_density(torch.fft.irfft2(Sf, s=(2 * H, 2 * W)), H, W)[..., : W // 2 + 1]
+    return Sf[..., ::2, ::2], K
 
 
 def _sym_sqrt(A: torch.Tensor, inverse: bool = False, both: bool = False):
@@ -382,7 +513,7 @@ def optimal_smooth_share(ring_power: torch.Tensor, ring_weight: torch.Tensor, ex
 def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodic: torch.Tensor | None = None,
                     smooth_share: float | torch.Tensor | None = None, fine: torch.Tensor | None = None,
                     rounds: int = MOISAN_ROUNDS, spectrum: torch.Tensor | None = None,
-                    shares: list | None = None) -> torch.Tensor:
+                    shares: list | None = None, moisan: bool = False, view: str | None = None) -> torch.Tensor:
     """The colour band-limit factor ``radial (B, K, C, C)`` of a model with synthesis filter ``Fm``.
 
     ``raw (B, C, H, W)``: the zero-mean training planes; ``Fm``: the model's synthesis filter
@@ -404,21 +535,24 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     themselves, for a toroidal sample: no smooth part); ``spectrum``: their ``rfft2``, where the
     caller has it. Shared by the SAR, CAR and GMRF.
 
-    ``fine``: the model's filter ``F`` on the rfft half grid of the doubled crop ``(2H, 2W)``
-    (complex ``(B, 2H, W + 1, C, C)``; only for crops within the band grid). The target is the
-    crop's *Moisan* spectrum, which is not the material's density but
-    :func:`moisan_crop_density` of it; so ``rounds`` times the target is moved, per ring, by
-    the gap between the model's density and its crops' expected Moisan spectrum
+    ``moisan``: the target is the crop's *Moisan* spectrum,
+    which is not the material's density but its image under the Moisan operator; so ``rounds``
+    times the target is moved, per ring, by the gap between the model's density and the expected
+    Moisan spectrum of its tiles of the crop's size (``view`` ``"torus"``, default
+    :data:`MOISAN_VIEW`: :func:`moisan_torus_density`, from ``Fm``) or of its crops (``"crop"``:
+    :func:`moisan_crop_density`, from ``fine``, the filter on the rfft half grid of the doubled
+    crop, complex ``(B, 2H, W + 1, C, C)``, crops within the band grid only; passing ``fine``
+    implies ``moisan``; a crop larger than the band grid takes the gap of a band-grid tile,
+    scaled to its size)
     (``T ← ring(S) + T⁰ − ring(K(S))``, or the congruence ``T ← X ring(S) X`` with
-    ``X ring(K(S)) X = T⁰`` where that difference is not positive definite) and the factor refitted:
-    the model's tiles of the crop's size (:data:`MOISAN_VIEW` ``"torus"``, default) or its crops
-    (``"crop"``) then have the crop's Moisan spectrum.
+    ``X ring(K(S)) X = T⁰`` where that difference is not positive definite) and the factor
+    refitted: those tiles or crops then have the crop's Moisan spectrum.
     """
     from .sar import (
-        BAND_GRID,
         BAND_SMOOTH_SHARE,
         RADIAL_NODES,
         _radial_fit_setup,
+        band_grid,
     )
 
     B, C, H, W = raw.shape
@@ -456,7 +590,7 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     if shares is not None:
         shares.append(share)
     T = _lift_lowest_ring(T, tw, share[:, None, None] * smooth, H * W)
-    bgrid = (min(H, BAND_GRID), min(W, BAND_GRID))
+    bgrid = band_grid(H, W)
     # M depends on |f| only and is real: Re(M F Fᴴ Mᵀ) = M Re(F Fᴴ) Mᵀ, so the model's density is
     # summed over each distinct |f| of the band grid once (sar._radial_fit_setup), and every
     # round works on those few hundred |f| instead of the grid.
@@ -467,29 +601,56 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     valid = (tw > 0) & (msum > 0)
     Rt = T.new_zeros(B, K, C, C) + torch.eye(C, dtype=torch.float64, device=T.device)
 
-    def fixed_point(Rt, T):
-        for _ in range(iters):
+    def fixed_point(Rt, T, n=iters):
+        for _ in range(n):
             Mu = (Rt.permute(0, 2, 3, 1).reshape(B * C * C, K) @ interp).reshape(B, C, C, -1).permute(0, 3, 1, 2)
             S = torch.einsum("kr,brij->bkij", A, Mu @ S0 @ Mu.transpose(-1, -2))
             Rt = torch.where(valid[None, :, None, None], _congruence_root(S, T) @ Rt, Rt)
         return Rt
 
     Rt = fixed_point(Rt, T)
-    if fine is not None and rounds > 0 and bgrid == (H, W):
+    torus = (MOISAN_VIEW if view is None else view) == "torus"
+    if (moisan or fine is not None) and rounds > 0 and (bgrid == (H, W) or torus):
         T0 = T
-        ri = idx.clamp_min(0)
-        Ff = fine.to(torch.complex128).reshape(B, 2 * H, W + 1, C, C)
+        h, w = bgrid
+        gap_scale = 1.0
+        if torus:  # a tile of the band grid's size: the band grid's filter
+            Ff, gsize = Fm.to(torch.complex128).reshape(B, h, w // 2 + 1, C, C), bgrid
+            # The Moisan gap K − S of a tile is ∝ 1 / its side (moisan_torus_density: the border
+            # terms are 1/H, 1/W times means over the frequencies): a crop larger than the band grid
+            # takes the band grid tile's gap scaled by sqrt(hw / HW) (measured: within 0.3 dB of
+            # the exact gap at 256², 128² and 96 × 128, for gaps up to 22 dB).
+            gap_scale = math.sqrt(h * w / (H * W))
+        elif fine is None:
+            raise ValueError("the crop view of the Moisan rounds needs the filter on the doubled grid (fine=)")
+        else:
+            Ff, gsize = fine.to(torch.complex128).reshape(B, 2 * H, W + 1, C, C), (2 * H, 2 * W)
+        bidx, bwt = _ring_layout(h, w, str(raw.device))[:2]
+        ri = bidx.clamp_min(0)
+        btw = torch.zeros(K, dtype=torch.float64, device=raw.device).index_add_(0, ri, bwt)
 
-        def ring_real(v):  # (B, H, Wr, C, C) → ring means of the real part (B, K, C, C)
-            out = v.real.new_zeros(B, K, C * C).index_add_(1, ri, v.real.reshape(B, -1, C * C) * wt[None, :, None])
-            return (out / tw.clamp_min(1e-300)[None, :, None]).reshape(B, K, C, C)
+        def ring_real(v):  # (B, h, wr, C, C) → ring means of the real part (B, K, C, C)
+            out = v.real.new_zeros(B, K, C * C).index_add_(1, ri, v.real.reshape(B, -1, C * C) * bwt[None, :, None])
+            return (out / btw.clamp_min(1e-300)[None, :, None]).reshape(B, K, C, C)
 
-        for _ in range(int(rounds)):
-            G = _radial_filter(Rt, (2 * H, 2 * W), half=True).to(torch.complex128) @ Ff
-            Sf = G @ G.conj().transpose(-1, -2)  # (B, 2H, W + 1, C, C): the model's cross-spectra
-            cov = _moisan_covariance(Sf.permute(0, 3, 4, 1, 2), (H, W))  # c_ij(Δ), (B, C, C, 2H, 2W)
-            Kc = moisan_crop_density(cov, H, W)[..., : W // 2 + 1].permute(0, 3, 4, 1, 2)
-            Sk, Kk = ring_real(Sf[:, ::2, ::2]), ring_real(Kc)  # the crop's own frequencies
+        keep = torch.zeros(B, dtype=torch.bool, device=raw.device)
+        if torus:
+            # Images whose tiles are within MOISAN_MIN_GAP_DB of the density keep their target.
+            keep = _moisan_gap_db(*_tile_gap(Rt, Ff, bgrid, (H, W))) < MOISAN_MIN_GAP_DB
+            # M is real, so Re(M F Fᴴ Mᵀ) = M Re(F Fᴴ) Mᵀ; and the torus view's ring means need the
+            # real part only (moisan_torus_density's multipliers are real): real products per round.
+            P0 = (Ff @ Ff.conj().transpose(-1, -2)).real if not bool(keep.all()) else None
+        for _ in range(0 if bool(keep.all()) else int(rounds)):
+            Mg = _radial_filter(Rt, gsize, half=True)
+            if torus:
+                Sf = Mg @ P0 @ Mg.transpose(-1, -2)  # the real part of the model's cross-spectra
+            else:
+                G = Mg.to(torch.complex128) @ Ff
+                Sf = G @ G.conj().transpose(-1, -2)  # the model's cross-spectra (B, ·, ·, C, C)
+            Sk, Kc = _moisan_view(Sf.permute(0, 3, 4, 1, 2), bgrid, view)
+            Sk, Kk = ring_real(Sk.permute(0, 3, 4, 1, 2)), ring_real(Kc.permute(0, 3, 4, 1, 2))
+            if gap_scale != 1.0:
+                Kk = Sk + gap_scale * (Kk - Sk)
             # Rings with no frequency (small crops) or a non-finite gap keep their target (identity
             # stand-ins there, so that the eigen-decompositions stay defined).
             eye = torch.eye(C, dtype=T0.dtype, device=T0.device).expand_as(T0)
@@ -503,7 +664,8 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
             Tm = X @ Sk @ X
             pd = torch.linalg.eigvalsh(Ta)[..., 0] > 1e-3 * torch.linalg.eigvalsh(Tm)[..., -1]
             T = torch.where((pd & use)[..., None, None], Ta, torch.where(m, Tm, T0))
-            Rt = fixed_point(Rt, T)
+            T = torch.where(keep[:, None, None, None], T0, T)
+            Rt = fixed_point(Rt, T, ROUND_ITERS)  # (from the last round's factor)
     if not bool(valid.all()):  # rings with no frequency (small images): the nearest fitted node's
         k = torch.arange(K, device=Rt.device)
         vk = k[valid]
@@ -639,6 +801,60 @@ def plane_power(filt: torch.Tensor, W: int, rings: bool = False) -> torch.Tensor
     return (a.sum(-2) * half_weights(W, filt.device)).sum(-1)
 
 
+# Per-ring power match (match_plane_power): rings of more frequencies keep a draw's own power. A
+# colour draw's ring power scatters by about its cross-coupling / sqrt(n) (n: the ring's
+# frequencies): at most 1.6 % (0.07 dB) above 4096. At 1024² only the lowest ring is matched
+# (the query's draw 77 → 57 ms against a 51-ms floor, benchmarks/speed.py); up to 256² every ring.
+MATCH_RING_MAX = 4096
+
+
+@functools.lru_cache(maxsize=32)
+def _match_blocks(H: int, W: int, device: str):
+    """Where only the leading rings of at most :data:`MATCH_RING_MAX` frequencies are matched:
+    ``(k, [(rows slice, ring index (h, c) with the rest mapped to k, twin weights (h, c))] ×
+    2, c)``, the two row blocks (top, bottom) of the first ``c`` columns that hold rings
+    ``0..k-1``; None where every ring is matched (the blocks would cover the grid)."""
+    idx, wt, _, counts, _ = _ring_layout(H, W, device)
+    n = torch.diff(torch.tensor([0, *counts])).tolist()
+    k = 0
+    while k < len(n) and n[k] <= MATCH_RING_MAX:
+        k += 1
+    f = k / 32  # rings 0..k-1 lie within |f| <= k / 32 (ring j's outer edge (j + 1) / 32)
+    R, Cc = math.floor(H * f), math.floor(W * f) + 1
+    if k == len(n) or 2 * R + 1 >= H or Cc >= W // 2 + 1:
+        return None
+    if k == 0:  # every ring that large: none matched
+        return 0, [], 0
+    Wr = W // 2 + 1
+    ring = torch.where((idx < 0) | (idx >= k), k, idx).reshape(H, Wr)
+    w2 = wt.reshape(H, Wr)
+    out = []
+    for rows in (slice(0, R + 1), slice(H - R, H)):
+        out.append((rows, ring[rows, :Cc].contiguous(), w2[rows, :Cc].contiguous()))
+    return k, out, Cc
+
+
+def _match_low_rings(y: torch.Tensor, power: torch.Tensor, blocks) -> torch.Tensor:
+    """:func:`match_plane_power` for the rings ``0..k-1`` of :func:`_match_blocks`, in place."""
+    k, parts, Cc = blocks
+    if k == 0:
+        return y
+    got = y.real.new_zeros(*y.shape[:-2], k + 1, dtype=torch.float64)
+    views = []
+    for rows, ring, wt in parts:
+        v = y[..., rows, :Cc]
+        a = torch.view_as_real(v).square().sum(-1).to(torch.float64) * wt
+        got.index_add_(-1, ring.flatten(), a.flatten(-2))
+        views.append((v, ring))
+    p = power[..., :k].to(torch.float64)
+    g = got[..., :k]
+    scale = torch.where((p > 0) & (g > 0), (p / g.clamp_min(1e-300)).sqrt(), torch.ones_like(p))
+    scale = torch.cat([scale, torch.ones_like(scale[..., :1])], -1).to(y.real.dtype)
+    for v, ring in views:
+        v.mul_(scale[..., ring])
+    return y
+
+
 def match_plane_power(y: torch.Tensor, power: torch.Tensor, W: int) -> torch.Tensor:
     """Scale each plane of a half spectrum ``y (B, C, H, W // 2 + 1)`` (in place) so that its
     power, DC excluded, is ``power (B, C)`` (:func:`plane_power` of the filter that drew it), or
@@ -651,10 +867,14 @@ def match_plane_power(y: torch.Tensor, power: torch.Tensor, W: int) -> torch.Ten
     ring, it also keeps the draw's radial profile: where a plane's variance sits in the lowest
     ring's handful of frequencies (a crop's shading), one scalar set by that ring's scatter
     moved every other ring of a draw too (a cheek of chelsea, JPEG: rings 2-15 1.3 dB low on
-    4 draws).
+    4 draws). Rings of more than :data:`MATCH_RING_MAX` frequencies (large grids) keep the
+    draw's power (its scatter there is below 0.07 dB).
     """
     r = torch.view_as_real(y)
     if power.dim() == 3:
+        blocks = _match_blocks(y.shape[-2], W, str(y.device))
+        if blocks is not None:  # only the rings with few frequencies, in their low-frequency blocks
+            return _match_low_rings(y, power, blocks)
         got = _ring_sums(torch.mul(r[..., 0], r[..., 0]).addcmul_(r[..., 1], r[..., 1]), W)
         p = power.to(torch.float64)
         scale = torch.where((p > 0) & (got > 0), (p / got.clamp_min(1e-300)).sqrt(), torch.ones_like(p))
