@@ -504,7 +504,11 @@ def test_recursion_draws_have_the_windows_expected_ring_powers():
     # whose sum is the variance the estimator calibrated: every draw has the crop's std. (One
     # scalar per plane instead moved every ring with the lowest one's luck: CAR medians on
     # benchmarks/real_textures.py native / JPEG 0.63 / 0.59 -> 0.72 / 0.69 dB; per ring 0.65 / 0.60.)
-    from torchbtf.models.car import car_synthesis_method, car_window_power, car_window_variance
+    from torchbtf.models.car import (
+        car_synthesis_method,
+        car_window_power,
+        car_window_variance,
+    )
     from torchbtf.textures import real_texture
 
     x = real_texture("coffee", "native", 64, dtype=F64)

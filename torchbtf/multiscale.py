@@ -82,6 +82,14 @@ COARSE_OPTIONS = {"band_form": "gains", "support_bytes": 800, "band_moisan": 1}
 # 1.45, the criterion sums the planes and does not see its chroma), held out 0.55 / 1.03 /
 # 1.38 / 0.54 → 0.51 / 0.99 / 1.32 / 0.54 (the band grid at 96).
 BLEND_MOISAN = True
+# A candidate with more coarse-level weight (a larger crossover; candidates in that order) is
+# taken only where it fits the rings this much better than the finer one already chosen: the
+# criterion sums the planes and sees no chroma, and near-ties went to the coarse levels
+# (immunohistochemistry JPEG: 0.59 → 1.45 dB, crossover 1/4). Measured on
+# benchmarks/real_textures.py, ms3 medians native / upsample2 / blur / JPEG 0.55 / 0.64 / 0.87 /
+# 0.76 → 0.55 / 0.65 / 0.87 / 0.49 dB (0.05, 0.1 and 0.2 the same); held out unchanged (0.38 /
+# 0.88 / 0.99 / 0.39).
+BLEND_MARGIN_DB = 0.1
 
 
 @dataclasses.dataclass(frozen=True)
@@ -498,7 +506,9 @@ def fit_blend_scaled(levels, x: torch.Tensor, candidates=CROSSOVERS, densities: 
     its target), so no per-octave gains: measured on ``benchmarks/real_textures.py``, gains on
     top of them made the medians worse (docs/real_textures.md). With :data:`BLEND_MOISAN`
     (default) a candidate's ring powers are those of its tiles' expected Moisan spectrum
-    (:func:`_tile_moisan_gap`), what the crop's periodic component is compared with.
+    (:func:`_tile_moisan_gap`), what the crop's periodic component is compared with; a later
+    (coarser) candidate replaces the best one only where its error is :data:`BLEND_MARGIN_DB`
+    lower.
 
     Shape:
         ``x (B, C, H, W)`` → crossover ``(B,)``, amplitudes ``(B, C)``.
@@ -541,7 +551,7 @@ def fit_blend_scaled(levels, x: torch.Tensor, candidates=CROSSOVERS, densities: 
         err = (_db(ring_power) - target).pow(2).mean(-1).sqrt()
         spread_enough = spread >= min_spread
         # Spread enough beats not; then the smaller error (or, among the too concentrated, the more spread).
-        better = torch.where(spread_enough, (best_sp < min_spread) | (err < best - 1e-9),
+        better = torch.where(spread_enough, (best_sp < min_spread) | (err < best - BLEND_MARGIN_DB - 1e-9),
                              (best_sp < min_spread) & (spread > best_sp))
         best = torch.where(better, err, best)
         best_sp = torch.where(better, spread, best_sp)
