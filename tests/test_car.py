@@ -13,7 +13,12 @@ from torchbtf.models.car import (
     CARSynthesizer,
     car_fit,
     car_recursion,
+    car_spectral_filter,
+    car_spectral_power,
+    car_synthesis_method,
     car_synthesize,
+    car_window_power,
+    car_window_variance,
     wavefront_slope,
 )
 from torchbtf.support import Support
@@ -471,29 +476,26 @@ def test_spectral_draws_fit_the_crops_moisan_spectrum_with_their_tiles(name, mon
     assert dist[True] < dist[False] - 0.3, dist
 
 
+def _std_ratios(p, x, n, kind="phase"):
+    """Per draw and plane, the std of ``n`` draws of ``p`` at ``x``'s size over ``x``'s: ``(n, C)``."""
+    ys = torch.cat([CARSynthesizer(noise_kind=kind)(p, x.shape[-2:], generator=_gen(s)) for s in range(n)])
+    return ys.std((-2, -1)) / x.std((-2, -1))
+
+
 def test_spectral_colour_draws_are_matched_to_their_power_per_ring():
     # A colour filter mixes the planes' random-phase noises; one draw's cross terms left a plane a
     # few % off where its power sits in few frequencies (blurred coffee, 96²: 4-draw std 0.90x).
     # Each plane of a draw now has the filter's ring powers, so its calibrated variance, exactly.
-    from torchbtf.models.car import (
-        car_spectral_filter,
-        car_spectral_power,
-        car_synthesis_method,
-    )
     from torchbtf.textures import real_texture
 
     x = real_texture("coffee", "blur", 64, dtype=F64)
     p = CAREstimator(stabilize=True)(x)
     assert bool(car_synthesis_method(p.coef, p.support).all()) and x.shape[1] == 3
-    ys = torch.cat([CARSynthesizer()(p, (64, 64), generator=_gen(s)) for s in range(4)])
-    ratio = ys.std((-2, -1)) / x.std((-2, -1))
+    ratio = _std_ratios(p, x, 4)
     torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=1e-6, rtol=0)
-    F = car_spectral_filter(p, (64, 64))
-    P = car_spectral_power(F, 64)
-    assert P.shape == (1, 3, 17)
+    assert car_spectral_power(car_spectral_filter(p, (64, 64)), 64).shape == (1, 3, 17)
     # Without the match (Gaussian noise through the same filter) the draws scatter.
-    yg = torch.cat([CARSynthesizer(noise_kind="gaussian")(p, (64, 64), generator=_gen(s)) for s in range(4)])
-    assert float((yg.std((-2, -1)) / x.std((-2, -1)) - 1).abs().max()) > 0.02
+    assert float((_std_ratios(p, x, 4, "gaussian") - 1).abs().max()) > 0.02
 
 
 def test_recursion_draws_have_the_windows_expected_ring_powers():
@@ -504,11 +506,6 @@ def test_recursion_draws_have_the_windows_expected_ring_powers():
     # whose sum is the variance the estimator calibrated: every draw has the crop's std. (One
     # scalar per plane instead moved every ring with the lowest one's luck: CAR medians on
     # benchmarks/real_textures.py native / JPEG 0.63 / 0.59 -> 0.72 / 0.69 dB; per ring 0.65 / 0.60.)
-    from torchbtf.models.car import (
-        car_synthesis_method,
-        car_window_power,
-        car_window_variance,
-    )
     from torchbtf.textures import real_texture
 
     x = real_texture("coffee", "native", 64, dtype=F64)
@@ -516,14 +513,13 @@ def test_recursion_draws_have_the_windows_expected_ring_powers():
     assert not bool(car_synthesis_method(p.coef, p.support).any())
     P = car_window_power(p, (64, 64))
     assert P.shape == (1, 3, 17)
-    torch.testing.assert_close(P.sum(-1) / 64 ** 4, car_window_variance(p, (64, 64)), rtol=2e-3, atol=0)
-    torch.testing.assert_close(car_window_variance(p, (64, 64)), x.var((-2, -1), correction=0), rtol=1e-9, atol=0)
-    ys = torch.cat([CARSynthesizer()(p, (64, 64), generator=_gen(s)) for s in range(4)])
-    ratio = ys.std((-2, -1)) / x.std((-2, -1))
+    var = car_window_variance(p, (64, 64))
+    torch.testing.assert_close(P.sum(-1) / 64 ** 4, var, rtol=2e-3, atol=0)
+    torch.testing.assert_close(var, x.var((-2, -1), correction=0), rtol=1e-9, atol=0)
+    ratio = _std_ratios(p, x, 4)
     torch.testing.assert_close(ratio, torch.ones_like(ratio), atol=2e-3, rtol=0)
     assert float(ratio.std(0).max()) < 1e-9  # the same in every draw
-    yg = torch.cat([CARSynthesizer(noise_kind="gaussian")(p, (64, 64), generator=_gen(s)) for s in range(8)])
-    assert float((yg.std((-2, -1)) / x.std((-2, -1))).std(0).min()) > 0.05
+    assert float(_std_ratios(p, x, 8, "gaussian").std(0).min()) > 0.05
     # At another size: that window's expected variance, not the crop's.
     big = car_synthesize(p, (96, 80), generator=_gen(9))
     torch.testing.assert_close(big.var((-2, -1), correction=0), car_window_variance(p, (96, 80)).to(big.dtype),
