@@ -50,7 +50,7 @@ from .models.base import (
     factor_model,
     params_from_state,
 )
-from .models.spectral import half_weights, moisan_torus_density
+from .models.spectral import _moisan_view, half_weights
 from .pyramid import collapse, gaussian_pyramid, laplacian_pyramid, level_sizes
 
 __all__ = ["COARSE_OPTIONS", "CROSSOVERS", "MODES", "MultiscaleModel", "MultiscaleParams", "coherent_filter",
@@ -417,6 +417,12 @@ def _db(v: torch.Tensor) -> torch.Tensor:
     return 10 * torch.log10(v.clamp_min(1e-30))
 
 
+def _metric_rings(f: torch.Tensor) -> list[torch.Tensor]:
+    """The masks of :func:`torchbtf.metrics.power_spectrum_distance`'s 16 rings of ``|f|`` (in
+    (0, 0.5] cycles per pixel) on a grid of radial frequencies ``f``."""
+    return [(f > 0.5 * j / 16) & (f <= 0.5 * (j + 1) / 16) for j in range(16)]
+
+
 def _ring_setup(x: torch.Tensor, dev):
     """The blend fits' ring machinery on ``x``'s half grid, by distinct ``|f|``.
 
@@ -436,8 +442,7 @@ def _ring_setup(x: torch.Tensor, dev):
     P = _abs2(Y).sum(1) / (H * W)  # (B, H, Wr)
     f = _radial_frequency((H, W), _grid((H, W), dev))
     wcol = half_weights(W, dev)
-    rings = [((f > 0.5 * j / 16) & (f <= 0.5 * (j + 1) / 16)) for j in range(16)]
-    rings = torch.stack([m for m in rings if bool(m.any())]).to(torch.float64) * wcol  # (nb, H, Wr)
+    rings = torch.stack([m for m in _metric_rings(f) if bool(m.any())]).to(torch.float64) * wcol  # (nb, H, Wr)
     f, inv = torch.unique(f.flatten(), return_inverse=True)
     f = f[None]  # (1, R): a "grid" of the distinct |f|
     wsum = f.new_zeros(f.shape).index_add_(-1, inv, wcol.expand(H, -1).flatten()[None])
@@ -459,14 +464,12 @@ def _tile_moisan_gap(dens: list[torch.Tensor], size: tuple[int, int], L: int):
     expected Moisan spectrum of a tile of ``size`` minus the blended density (planes summed, the
     amplitudes squared applied). Computed on a tile of the grid's even frequencies (halved while
     both sides stay even and at least 64, and every ring keeps a frequency: 256² → 64²), the gap
-    scaled to ``size`` by ``sqrt(hw / HW)`` (the gap of a tile is ∝ 1 / its side, as the band
-    fits' rounds scale it; spectral.moisan_torus_density). ``dens``: the levels' diagonal
+    scaled to ``size`` as the band fits' rounds scale it (spectral._moisan_view). ``dens``: the levels' diagonal
     densities ``(B, C, H, W // 2 + 1)``.
     """
     H, W = size
     dev = dens[0].device
-    full = _radial_frequency(size, _grid(size, dev))
-    used = [j for j in range(16) if bool(((full > 0.5 * j / 16) & (full <= 0.5 * (j + 1) / 16)).any())]
+    used = [j for j, m in enumerate(_metric_rings(_radial_frequency(size, _grid(size, dev)))) if bool(m.any())]
     sub = 1
     while H % (2 * sub) == 0 and W % (2 * sub) == 0 and min(H, W) // (2 * sub) >= 64:
         sub *= 2
@@ -474,20 +477,20 @@ def _tile_moisan_gap(dens: list[torch.Tensor], size: tuple[int, int], L: int):
         hs, ws = H // sub, W // sub
         grid = _grid((hs, ws), dev)
         f = _radial_frequency((hs, ws), grid)
-        kept = [((f > 0.5 * j / 16) & (f <= 0.5 * (j + 1) / 16)) for j in used]
+        rings = _metric_rings(f)
+        kept = [rings[j] for j in used]
         if sub == 1 or all(bool(m.any()) for m in kept):
             break
         sub //= 2
     masks = torch.stack(kept).to(torch.float64) * half_weights(ws, dev)
     dsub = [d[..., ::sub, ::sub] for d in dens]
-    scale = math.sqrt(hs * ws / (H * W))
 
     def gap(c: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
         rho = _weights(L, (hs, ws), c.expand(a.shape[0]), grid)
         a2 = (a * a)[:, :, None, None]
         S = sum(r * (d * a2).sum(1) for r, d in zip(rho, dsub))  # (B, hs, ws // 2 + 1)
-        D = moisan_torus_density(S, ws) - S
-        return scale * torch.einsum("bhw,nhw->bn", D, masks) / masks.sum((-2, -1))
+        S, K = _moisan_view(S, (hs, ws), "torus", size)
+        return torch.einsum("bhw,nhw->bn", K - S, masks) / masks.sum((-2, -1))
 
     return gap
 

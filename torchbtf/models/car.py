@@ -1181,21 +1181,24 @@ class CARSynthesizer(nn.Module):
         self.cache_size = int(cache_size)
         self._cache = FilterCache()  # the spectral draws' filters
 
-    def _spectral_filter(self, params: CARParams, size) -> tuple[torch.Tensor, torch.Tensor]:
-        key = tuple(None if t is None else t.detach().cpu().numpy().tobytes()
-                    for t in (params.coef, params.noise_cov, params.radial)) + (
+    @staticmethod
+    def _key(params: CARParams, size) -> tuple:
+        """The cache key of what depends on the field's density at ``size``: the coefficients,
+        the noise covariance and the band factor (by value)."""
+        return tuple(None if t is None else t.detach().cpu().numpy().tobytes()
+                     for t in (params.coef, params.noise_cov, params.radial)) + (
             params.support, tuple(size), params.dtype, str(params.device))
+
+    def _spectral_filter(self, params: CARParams, size) -> tuple[torch.Tensor, torch.Tensor]:
         def build():
             F = car_spectral_filter(params, tuple(size))
             return F, car_spectral_power(F, size[1])
 
-        return self._cache.fetch(key, build, self.cache_size)
+        return self._cache.fetch(self._key(params, size), build, self.cache_size)
 
     def _window_power(self, params: CARParams, size) -> torch.Tensor:
-        key = ("window",) + tuple(None if t is None else t.detach().cpu().numpy().tobytes()
-                                  for t in (params.coef, params.noise_cov, params.radial, params.mean)) + (
-            params.support, tuple(size), params.dtype, str(params.device))
-        return self._cache.fetch(key, lambda: car_window_power(params, tuple(size)), self.cache_size)
+        return self._cache.fetch(("window",) + self._key(params, size), lambda: car_window_power(params, tuple(size)),
+                                 self.cache_size)
 
     def clear_cache(self) -> None:
         self._cache.clear()

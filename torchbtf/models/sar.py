@@ -2145,16 +2145,13 @@ class SAREstimator(nn.Module):
             ff = _radial_freq(gsize, coef.device)
             ti, tw = _ring_index(_radial_freq(bgrid, coef.device), bgrid[1])
             t0, wt = tg
-            # A crop larger than the band grid: a band-grid tile's gap scaled to its size (fit_colour_band).
-            gap_scale = math.sqrt(bgrid[0] * bgrid[1] / (z.shape[-2] * z.shape[-1]))
-            first = True
-            for _ in range(self.band_moisan):
-                Sf, Kc = _moisan_view((base * radial_gain(g.reshape(B * C, -1), ff))[:, None, None], bgrid)
+            for r in range(self.band_moisan):
+                # (a crop larger than the band grid: a band-grid tile's gap scaled to its size)
+                Sf, Kc = _moisan_view((base * radial_gain(g.reshape(B * C, -1), ff))[:, None, None], bgrid,
+                                      size=z.shape[-2:])
                 (Kk, rw), Sk = _ring_means(Kc[:, 0, 0].real, ti, tw), _ring_means(Sf[:, 0, 0], ti, tw)[0]
-                Kk = Sk + gap_scale * (Kk - Sk)
-                if first and bool((_moisan_gap_db(Kk, Sk, rw > 0) < _spectral.MOISAN_MIN_GAP_DB).all()):
+                if r == 0 and bool((_moisan_gap_db(Kk, Sk, rw > 0) < _spectral.MOISAN_MIN_GAP_DB).all()):
                     break  # nothing to correct (spectral.MOISAN_MIN_GAP_DB)
-                first = False
                 add = Sk + t0 - Kk
                 t = torch.where(add > 0.1 * t0, add, t0 * Sk / Kk.clamp_min(1e-300))
                 g = fit_radial_gain(band_model(sigma2), bgrid, target=(t, wt), start=g.reshape(B * C, -1)

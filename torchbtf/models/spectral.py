@@ -305,7 +305,6 @@ def _radial_filter(radial: torch.Tensor | None, size, half: bool = False) -> tor
 # rounds (the grey crops) 0.87 / 1.11 / 1.81 / 0.85 → 0.87 / 0.96 / 1.38 / 0.85; 3 rounds
 # gain most of it (6: within 0.05 dB).
 MOISAN_ROUNDS = 3
-ROUND_ITERS = 8
 # The rounds are skipped for an image whose model tiles' expected Moisan ring powers (the plane
 # traces) are all within this of the density's: measured, native and JPEG crops 0.02-0.1 dB
 # (96² and 256²), blurred and upsampled ones 0.6-5 dB.
@@ -331,17 +330,11 @@ def _tile_gap(Rt: torch.Tensor, Ff: torch.Tensor, bgrid: tuple[int, int], size: 
     hs, ws = h // sub, w // sub
     G = _radial_filter(Rt, (hs, ws), half=True).to(Ff.dtype) @ Ff[:, ::sub, ::sub]
     t = torch.view_as_real(G).square().sum((-3, -2, -1)) if G.is_complex() else G.square().sum((-2, -1))
-    Kt = moisan_torus_density(t, ws)
-    idx, wt = _ring_layout(hs, ws, str(t.device))[:2]
-    ri = idx.clamp_min(0)
-    n = Rt.shape[1]
-    tw = torch.zeros(n, dtype=torch.float64, device=t.device).index_add_(0, ri, wt)
+    S, K = _moisan_view(t, (hs, ws), "torus", size)
+    tw = _ring_weight(hs, ws, str(t.device))
+    return _ring_sums(K, ws) / tw.clamp_min(1e-300), _ring_sums(S, ws) / tw.clamp_min(1e-300), tw > 0
 
-    def rings(v):
-        return v.new_zeros(v.shape[0], n).index_add_(1, ri, v.reshape(v.shape[0], -1) * wt) / tw.clamp_min(1e-300)
 
-    Sk, Kk = rings(t), rings(Kt)
-    return Sk + math.sqrt(hs * ws / (size[0] * size[1])) * (Kk - Sk), Sk, tw > 0
 # Whose Moisan spectrum the rounds match to the crop's: "torus" (default), a synthesized tile of
 # the crop's size (seamless: its periodic component still loses a smooth part driven by its wrap
 # differences, which lifts a blurred tile's highest rings by 2-3 dB); "crop", a crop of the
@@ -371,23 +364,28 @@ def _moisan_covariance(Sf: torch.Tensor, size: tuple[int, int], view: str | None
     return torch.fft.irfft2(Sf[..., ::2, ::2], s=(H, W)).repeat(*rep)
 
 
-def _moisan_view(Sf: torch.Tensor, size: tuple[int, int], view: str | None = None
-                 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """The model's density and its view's expected Moisan spectrum, on the crop's rfft half grid.
+def _moisan_view(Sf: torch.Tensor, tile: tuple[int, int], view: str | None = None,
+                 size: tuple[int, int] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+    """The model's density and its view's expected Moisan spectrum, on the tile's rfft half grid.
 
-    ``view`` (default :data:`MOISAN_VIEW`): ``"torus"``, ``Sf (..., H, W // 2 + 1)`` the density
-    at a tile's own frequencies (:func:`moisan_torus_density`); ``"crop"``, ``Sf (..., 2H, W + 1)``
-    on the doubled grid's half grid, whose covariance :func:`moisan_crop_density` takes.
-    Returns ``(S, K)``, both ``(..., H, W // 2 + 1)``. Shape: ``Sf (..., C, C, ·, ·)`` (the
-    cross-spectra; ``C = 1`` for one plane).
+    ``view`` (default :data:`MOISAN_VIEW`): ``"torus"``, ``Sf (..., h, w // 2 + 1)`` the density
+    at a tile's own frequencies (:func:`moisan_torus_density`); ``"crop"``, ``Sf (..., 2h, w + 1)``
+    on the doubled grid's half grid, whose covariance (:func:`_moisan_covariance`)
+    :func:`moisan_crop_density` takes. Returns ``(S, K)``, both ``(..., h, w // 2 + 1)``.
+    ``size``: the crop's, where larger than the ``tile`` (torus view): the gap ``K − S`` of a tile
+    is ∝ 1 / its side (the border terms of :func:`moisan_torus_density` are ``1/H``, ``1/W`` times
+    means over the frequencies), so the tile's gap is scaled by ``sqrt(hw / HW)`` (measured: within
+    0.35 dB of the exact gap at 256², 128² and 96 × 128, for gaps up to 22 dB; tested).
+    Shape: ``Sf (..., C, C, ·, ·)`` for the crop view (the cross-spectra; ``C = 1`` for one plane).
     """
     view = MOISAN_VIEW if view is None else view
-    if view not in MOISAN_VIEWS:
-        raise ValueError(f"view must be one of {MOISAN_VIEWS}, got {view!r}")
-    H, W = size
+    h, w = tile
     if view == "torus":
-        return Sf, moisan_torus_density(Sf, W)
-    K = moisan_crop_density(torch.fft.irfft2(Sf, s=(2 * H, 2 * W)), H, W)[..., : W // 2 + 1]
+        K = moisan_torus_density(Sf, w)
+        if size is not None and tuple(size) != (h, w):
+            K = Sf + math.sqrt(h * w / (size[0] * size[1])) * (K - Sf)
+        return Sf, K
+    K = moisan_crop_density(_moisan_covariance(Sf, tile, view), h, w)[..., : w // 2 + 1]
     return Sf[..., ::2, ::2], K
 
 
@@ -571,14 +569,14 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     # Ring sums of the real cross-periodogram Re(Z_i Z_j*) (twins counted twice): per ring the
     # Gram matrix of the planes' real and imaginary parts over its frequencies, one bmm each
     # (the frequencies gathered ring by ring once): one pass over the spectrum.
-    idx, wt, order, counts, sw = _ring_layout(H, W, str(raw.device))
+    _, _, order, counts, sw = _ring_layout(H, W, str(raw.device))
     X = torch.view_as_real(Z).reshape(B, C, -1, 2)[:, :, order] * sw[:, None]  # (B, C, n, 2)
     sums = []  # (B, C, C) per ring
     for a, b in zip([0, *counts[:-1]], counts):
         x = X[:, :, a:b].reshape(B, C, -1)
         sums.append(x @ x.transpose(1, 2))
     sums = torch.stack(sums, 1)  # (B, K, C, C)
-    tw = torch.zeros(K, dtype=torch.float64, device=raw.device).index_add_(0, idx.clamp_min(0), wt)
+    tw = _ring_weight(H, W, str(raw.device))
     T = sums / (H * W) / tw.clamp_min(1e-300)[:, None, None]
     # The crop's smooth part: the planes' covariance minus their periodic components' (Parseval).
     smooth = (torch.einsum("bihw,bjhw->bij", raw, raw) - sums.sum(1) / (H * W)) / (H * W)
@@ -601,8 +599,8 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     valid = (tw > 0) & (msum > 0)
     Rt = T.new_zeros(B, K, C, C) + torch.eye(C, dtype=torch.float64, device=T.device)
 
-    def fixed_point(Rt, T, n=iters):
-        for _ in range(n):
+    def fixed_point(Rt, T):
+        for _ in range(iters):
             Mu = (Rt.permute(0, 2, 3, 1).reshape(B * C * C, K) @ interp).reshape(B, C, C, -1).permute(0, 3, 1, 2)
             S = torch.einsum("kr,brij->bkij", A, Mu @ S0 @ Mu.transpose(-1, -2))
             Rt = torch.where(valid[None, :, None, None], _congruence_root(S, T) @ Rt, Rt)
@@ -613,25 +611,16 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
     if (moisan or fine is not None) and rounds > 0 and (bgrid == (H, W) or torus):
         T0 = T
         h, w = bgrid
-        gap_scale = 1.0
-        if torus:  # a tile of the band grid's size: the band grid's filter
+        if torus:  # a tile of the band grid's size (its gap scaled to the crop's): the band grid's filter
             Ff, gsize = Fm.to(torch.complex128).reshape(B, h, w // 2 + 1, C, C), bgrid
-            # The Moisan gap K − S of a tile is ∝ 1 / its side (moisan_torus_density: the border
-            # terms are 1/H, 1/W times means over the frequencies): a crop larger than the band grid
-            # takes the band grid tile's gap scaled by sqrt(hw / HW) (measured: within 0.3 dB of
-            # the exact gap at 256², 128² and 96 × 128, for gaps up to 22 dB).
-            gap_scale = math.sqrt(h * w / (H * W))
         elif fine is None:
             raise ValueError("the crop view of the Moisan rounds needs the filter on the doubled grid (fine=)")
         else:
             Ff, gsize = fine.to(torch.complex128).reshape(B, 2 * H, W + 1, C, C), (2 * H, 2 * W)
-        bidx, bwt = _ring_layout(h, w, str(raw.device))[:2]
-        ri = bidx.clamp_min(0)
-        btw = torch.zeros(K, dtype=torch.float64, device=raw.device).index_add_(0, ri, bwt)
+        btw = _ring_weight(h, w, str(raw.device)).clamp_min(1e-300)
 
-        def ring_real(v):  # (B, h, wr, C, C) → ring means of the real part (B, K, C, C)
-            out = v.real.new_zeros(B, K, C * C).index_add_(1, ri, v.real.reshape(B, -1, C * C) * bwt[None, :, None])
-            return (out / btw.clamp_min(1e-300)[None, :, None]).reshape(B, K, C, C)
+        def ring_real(v):  # (B, C, C, h, wr) → ring means of the real part (B, K, C, C)
+            return (_ring_sums(v.real, w) / btw).permute(0, 3, 1, 2)
 
         keep = torch.zeros(B, dtype=torch.bool, device=raw.device)
         if torus:
@@ -647,10 +636,8 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
             else:
                 G = Mg.to(torch.complex128) @ Ff
                 Sf = G @ G.conj().transpose(-1, -2)  # the model's cross-spectra (B, ·, ·, C, C)
-            Sk, Kc = _moisan_view(Sf.permute(0, 3, 4, 1, 2), bgrid, view)
-            Sk, Kk = ring_real(Sk.permute(0, 3, 4, 1, 2)), ring_real(Kc.permute(0, 3, 4, 1, 2))
-            if gap_scale != 1.0:
-                Kk = Sk + gap_scale * (Kk - Sk)
+            Sk, Kc = _moisan_view(Sf.permute(0, 3, 4, 1, 2), bgrid, view, (H, W))
+            Sk, Kk = ring_real(Sk), ring_real(Kc)
             # Rings with no frequency (small crops) or a non-finite gap keep their target (identity
             # stand-ins there, so that the eigen-decompositions stay defined).
             eye = torch.eye(C, dtype=T0.dtype, device=T0.device).expand_as(T0)
@@ -665,7 +652,7 @@ def fit_colour_band(raw: torch.Tensor, Fm: torch.Tensor, iters: int = 8, periodi
             pd = torch.linalg.eigvalsh(Ta)[..., 0] > 1e-3 * torch.linalg.eigvalsh(Tm)[..., -1]
             T = torch.where((pd & use)[..., None, None], Ta, torch.where(m, Tm, T0))
             T = torch.where(keep[:, None, None, None], T0, T)
-            Rt = fixed_point(Rt, T, ROUND_ITERS)  # (from the last round's factor)
+            Rt = fixed_point(Rt, T)  # (from the last round's factor)
     if not bool(valid.all()):  # rings with no frequency (small images): the nearest fitted node's
         k = torch.arange(K, device=Rt.device)
         vk = k[valid]
@@ -773,6 +760,14 @@ def _ring_of(H: int, W: int, device: str) -> torch.Tensor:
     """Each half-grid frequency's ring of :func:`_ring_layout`, DC as one more ring ``K`` (cached)."""
     idx, _, _, counts, _ = _ring_layout(H, W, device)
     return torch.where(idx < 0, len(counts), idx)
+
+
+@functools.lru_cache(maxsize=16)
+def _ring_weight(H: int, W: int, device: str) -> torch.Tensor:
+    """Frequencies per ring of :func:`_ring_layout` (twins counted twice), float64 ``(K,)`` (cached:
+    not to be modified)."""
+    idx, wt, _, counts, _ = _ring_layout(H, W, device)
+    return torch.zeros(len(counts), dtype=torch.float64, device=device).index_add_(0, idx.clamp_min(0), wt)
 
 
 def _ring_sums(a: torch.Tensor, W: int) -> torch.Tensor:
